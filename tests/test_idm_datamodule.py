@@ -41,3 +41,24 @@ def test_single_episode_serves_both_and_warns(tmp_path: Path, caplog: pytest.Log
 def test_a_missing_folder_is_a_data_error(tmp_path: Path) -> None:
     with pytest.raises(DataError, match="does not exist"):
         FrameDataModule([{"root": str(tmp_path / "nowhere")}], 48, 32, batch_size=2).setup("fit")
+
+
+def test_evaluation_splits_are_validated_by_name_without_augmentation(tmp_path: Path) -> None:
+    ensure_synthetic_dataset(tmp_path / "target", episodes=2, num_steps=8, seed=1, height=24, width=32)
+    ensure_synthetic_dataset(tmp_path / "other", episodes=1, num_steps=6, seed=9, height=24, width=32, style=1)
+    datamodule = FrameDataModule(
+        [{"root": str(tmp_path / "target")}], 48, 32, batch_size=4, augment={"color_jitter": 0.5},
+        eval_sources={"other": {"root": str(tmp_path / "other")}},
+    )
+    assert datamodule.val_names == ["val", "other"]
+    loaders = datamodule.val_dataloader()
+    assert [len(loader.dataset) for loader in loaders] == [8, 6]
+    splits = datamodule.split_datasets()
+    assert list(splits) == ["train", "val", "other"]
+    # the summary sees the training frames as stored, not jittered
+    first = splits["train"][0]["frame"]
+    assert torch.equal(first, splits["train"][0]["frame"]) and len(splits["train"]) == 8
+    with pytest.raises(DataError, match="reserved"):
+        FrameDataModule([{"root": str(tmp_path / "target")}], 48, 32, 4, eval_sources={"val": {"root": "x"}})
+    with pytest.raises(DataError, match="no `root`"):
+        FrameDataModule([{"root": str(tmp_path / "target")}], 48, 32, 4, eval_sources={"bg": {}})

@@ -98,6 +98,24 @@ def test_mask_works_at_odd_sizes_one_after_another() -> None:
     assert MaskUNet(width=4, levels=3)(torch.zeros(1, 3, 9, 13)).shape == (1, 1, 9, 13)
 
 
+def test_strided_mask_is_full_size_follows_the_pooled_frame_and_still_learns() -> None:
+    torch.manual_seed(0)
+    model = MaskedIDM(width=8, mask_stride=2)
+    frames, actions = _batch(n=2, size=(37, 29))
+    model.normalizer.fit(actions)
+    out = model(frames)
+    assert out.aux["mask"].shape == (2, 1, 37, 29)
+    # the logits are those of the U-Net on the 2x-pooled frame, upsampled
+    pooled = model.mask_net(torch.nn.functional.avg_pool2d(frames, 2, ceil_mode=True))
+    assert pooled.shape[-2:] == (19, 15)
+    assert torch.allclose(model.mask_logits(frames)[..., ::2, ::2].mean(), pooled.mean(), atol=0.05)
+    loss, _ = model.loss(out, actions)
+    loss.backward()
+    assert model.mask_net.stem[0].weight.grad.abs().sum() > 0
+    with pytest.raises(ConfigError, match="mask_stride"):
+        MaskedIDM(width=8, mask_stride=0)
+
+
 def test_overfits_eight_frames_to_full_accuracy() -> None:
     torch.manual_seed(0)
     frames, actions = _batch()
@@ -147,11 +165,23 @@ def test_midm_config_takes_idm_mask_weight(compose_config) -> None:
     assert isinstance(model, MaskedIDM) and model.mask_weight == pytest.approx(3e-3)
 
 
-def test_train_idm_writes_validation_metrics_json(compose_config, tmp_path: Path) -> None:
-    cfg = compose_config("target=idm", "idm=midm", "idm.params.width=4", "idm.train.augment.flip=true")
+def test_train_idm_scores_every_named_split_in_metrics_json(compose_config, cache_dir, tmp_path: Path) -> None:
+    heldout = cache_dir / "synthetic" / "heldout_style1"
+    cfg = compose_config(
+        "target=idm", "idm=midm", "idm.params.width=4", "idm.train.augment.flip=true",
+        f"+data.idm_eval.other_style={{root: {heldout}, generate: {{kind: synthetic, episodes: 1, num_steps: 12, "
+        "seed: 900, style: 1, instruction: wave}}",
+    )
     train(cfg, tmp_path)
     metrics = json.loads((tmp_path / "idm" / "metrics.json").read_text())
     assert metrics["split"] == "val" and metrics["idm"] == "midm" and metrics["params"]["mask_weight"] == 3e-3
-    assert 0 <= metrics["accuracy"] <= 1 and metrics["l1"] >= 0
-    assert len(metrics["l1_per_joint"]) == 14 and "right_gripper" in metrics["l1_per_joint"]
+    assert list(metrics["splits"]) == ["train", "val", "other_style"]
+    assert metrics["splits"]["other_style"]["items"] == 12 // cfg.idm.train.stride
+    assert metrics["accuracy"] == metrics["splits"]["val"]["accuracy"]
+    for split in metrics["splits"].values():
+        assert 0 <= split["accuracy"] <= 1 and split["l1"] > 0 and len(split["l1_per_joint"]) == 14
+    assert "right_gripper" in metrics["l1_per_joint"]
     assert (tmp_path / "idm" / "masks").is_dir()
+    # each split is also validated through the logger
+    logged = (next((tmp_path / "idm").rglob("metrics.csv"))).read_text().splitlines()[0]
+    assert "idm/val_accuracy" in logged and "idm/other_style_accuracy" in logged and "idm/other_style_l1" in logged

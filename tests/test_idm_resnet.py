@@ -48,6 +48,19 @@ def test_output_contract_and_predict_restores_mode() -> None:
         model(torch.zeros(2, 48, 32, 3))
 
 
+def test_bf16_predict_stays_close_to_float32_and_returns_float32() -> None:
+    torch.manual_seed(0)
+    model = ResNetIDM(depth=18, action_dim=14)
+    frames, actions = _batch(n=4)
+    model.normalizer.fit(actions)
+    full, half = model.predict(frames), model.predict(frames, precision="bf16")
+    assert half.dtype == torch.float32 and not torch.equal(full, half)  # really computed in bf16
+    scale = model.normalizer.std
+    assert ((half - full).abs() / scale).max() < 0.05  # a few bf16 ulps of the z-scores
+    with pytest.raises(ConfigError, match="precision"):
+        model.predict(frames, precision="fp8")
+
+
 def test_predict_refuses_an_unfitted_normalizer() -> None:
     with pytest.raises(ConfigError, match="not fitted"):
         ResNetIDM(depth=18).predict(torch.zeros(1, 3, 48, 32))

@@ -132,8 +132,10 @@ class ReplayPolicy:
         camera_width: int | None = None,
         embodiment: str = "aloha",
         batch_size: int = 64,
+        precision: str = "32",
     ) -> None:
         from vidar.data.embodiment import get_embodiment
+        from vidar.idm.base import PRECISIONS
         from vidar.data.observation import layout
 
         if int(frame_stride) < 1:
@@ -146,6 +148,9 @@ class ReplayPolicy:
         self.camera_width = int(camera_width or top[3] - top[2])
         self.frame_stride = int(frame_stride)
         self.batch_size = int(batch_size)
+        if precision not in PRECISIONS:
+            raise ConfigError(f"policy.precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+        self.precision = precision
         self._plan = ChunkedPlan(chunk)
         self._frames = np.zeros((0, self.height, self.width, 3), dtype=np.uint8)
 
@@ -174,7 +179,7 @@ class ReplayPolicy:
         for start in range(0, len(frames), self.batch_size):
             x = torch.from_numpy(np.ascontiguousarray(frames[start:start + self.batch_size]))
             x = x.to(device).permute(0, 3, 1, 2).float().div_(127.5).sub_(1.0)
-            out.append(self.model.predict(x).float().cpu())
+            out.append(self.model.predict(x, self.precision).cpu())
         return torch.cat(out).numpy().astype(np.float32)
 
     def act(self, observation: Observation, instruction: str) -> np.ndarray:
@@ -238,7 +243,7 @@ def _replay(node: DictConfig) -> Policy:
         model, height=node.get("height") or train_cfg.data.height, width=node.get("width") or train_cfg.data.width,
         frame_stride=node.get("frame_stride", 1), chunk=node.get("chunk", 100),
         camera_height=node.get("camera_height"), camera_width=node.get("camera_width"),
-        embodiment=train_cfg.data.embodiment,
+        embodiment=train_cfg.data.embodiment, precision=str(node.get("precision", "32")),
     )
 
 

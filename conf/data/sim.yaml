@@ -20,6 +20,16 @@ mixture:                                  # embodied pre-training: other tasks a
   - root: ${data.cache}/sim/transfer_cube_randomized
     weight: null
     generate: {kind: sim, task: transfer_cube, episodes: 4, split: randomized, seed: 1000, height: 120, width: 160, frame_stride: 5}
+idm_eval:                                 # held-out splits the IDM is scored on (idm/metrics.json), by name
+  clean:
+    root: ${data.cache}/sim/heldout/transfer_cube_clean
+    generate: {kind: sim, task: transfer_cube, episodes: 2, split: clean, seed: 500, height: 120, width: 160, frame_stride: 5}
+  unseen_background:
+    root: ${data.cache}/sim/heldout/transfer_cube_unseen_background
+    generate: {kind: sim, task: transfer_cube, episodes: 2, split: unseen_background, seed: 600, height: 120, width: 160, frame_stride: 5}
+  randomized:
+    root: ${data.cache}/sim/heldout/transfer_cube_randomized
+    generate: {kind: sim, task: transfer_cube, episodes: 2, split: randomized, seed: 2000, height: 120, width: 160, frame_stride: 5}
 num_frames: 8            # frames per clip, the first one is the conditioning observation
 fps: 8                   # clips are downsampled to this rate (paper: 8)
 height: 72               # aggregated frame (640x720 at full scale)

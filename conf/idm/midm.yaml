@@ -9,6 +9,7 @@ params:
   action_dim: 14
   mask_weight: ${idm.mask_weight}
   open_bias: 1.0     # initial mask logit: most pixels start visible
+  mask_stride: 1     # U-Net at 1/stride of the frame, logits upsampled (2 is ~4x cheaper at 180x160)
 optim:
   lr: 5.0e-4         # paper: 5e-4, AdamW (0.9, 0.999), warm-up 6,000 of 60,000 steps, weight decay 1e-2
   warmup_steps: 20   # the paper's 10% warm-up, scaled to the CPU default max_steps

@@ -9,3 +9,4 @@ camera_width: null
 frame_stride: 1     # IDM sees every k-th frame (50/k Hz); actions between frames are interpolated
 chunk: 100
 device: auto        # auto = cuda when available, else cpu
+precision: "32"      # IDM inference: "32" or bf16 (bfloat16 autocast, ~2x faster on CPUs with AMX)

@@ -5,23 +5,18 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import lightning as L
-import torch
 from omegaconf import DictConfig, OmegaConf
-from torch.utils.data import ConcatDataset, DataLoader
 
 from vidar import builders
 from vidar.data.datamodule import FrameDataModule, VideoDataModule
-from vidar.data.embodiment import EmbodimentSpec, get_embodiment
+from vidar.data.embodiment import get_embodiment
 from vidar.data.synthetic import ensure_synthetic_dataset
 from vidar.errors import ConfigError
 from vidar.stages import RUN_CONFIG, StageResult, run_stage
 from vidar.video.module import VideoDiffusionModule
-
-if TYPE_CHECKING:
-    from vidar.idm.base import InverseDynamics
 
 log = logging.getLogger(__name__)
 
@@ -129,11 +124,17 @@ def train_video(cfg: DictConfig, run_dir: Path) -> list[StageResult]:
 
 
 def train_idm(cfg: DictConfig, run_dir: Path) -> StageResult:
-    """Train the inverse dynamics model on the target demonstrations; write `idm/metrics.json`."""
+    """Train the inverse dynamics model on the target demonstrations; score it on every split (idm/metrics.json).
+
+    The splits are the training episodes, the held-out target episodes (`val`) and each named source of
+    `data.idm_eval` (e.g. held-out clean, `unseen_background` and `randomized` simulator episodes).
+    """
     from vidar.idm.module import IDMModule
 
     model = builders.build_idm(cfg.idm)
     optim, settings = cfg.idm.get("optim") or {}, cfg.idm.get("train") or {}
+    from vidar.idm.evaluate import write_idm_summary
+
     d = cfg.data
     spec = get_embodiment(d.embodiment)
     module = IDMModule(model, lr=optim.get("lr", 5e-4), warmup_steps=optim.get("warmup_steps", 6000),
@@ -142,44 +143,16 @@ def train_idm(cfg: DictConfig, run_dir: Path) -> StageResult:
         [target_source(d)], height=d.height, width=d.width, batch_size=settings.get("batch_size", 32),
         num_workers=d.num_workers, val_episodes=d.val_episodes, stride=settings.get("stride", 1), seed=cfg.seed,
         embodiment=d.embodiment, augment=builders.plain(settings.get("augment")),
+        eval_sources={name: prepare_source(source) for name, source in (d.get("idm_eval") or {}).items()},
     )
     result = run_stage(
         "idm", module, datamodule, run_dir / "idm",
         lambda folder: builders.build_trainer(cfg, folder, settings.get("max_steps", 1000)),
         identity(cfg.idm),
     )
-    write_idm_metrics(model, datamodule, spec, result.folder / "metrics.json", identity(cfg.idm))
+    write_idm_summary(model, datamodule.split_datasets(), spec, result.folder / "metrics.json", identity(cfg.idm),
+                      batch_size=datamodule.batch_size)
     return result
-
-
-@torch.no_grad()
-def write_idm_metrics(
-    model: InverseDynamics, datamodule: FrameDataModule, spec: EmbodimentSpec, path: Path, ident: dict[str, str]
-) -> dict[str, Any]:
-    """Accuracy, L1 and per-joint L1 of the trained IDM on the validation split (else the training split)."""
-    from vidar.idm.metrics import action_metrics
-
-    datamodule.setup("fit")
-    split, dataset = ("val", datamodule.val_set) if datamodule.val_set is not None else ("train", None)
-    if dataset is None:
-        log.warning("no validation episodes (data.val_episodes=0): idm/metrics.json reports the training split")
-        dataset = ConcatDataset([getattr(s, "dataset", s) for s in datamodule.train_sets])
-    loader = DataLoader(dataset, batch_size=datamodule.batch_size, shuffle=False)
-    device = next(model.parameters()).device
-    preds, targets = [], []
-    for batch in loader:
-        preds.append(model.predict(batch["frame"].to(device)).cpu())
-        targets.append(batch["action"].float())
-    metrics = action_metrics(torch.cat(preds), torch.cat(targets), spec.gripper_indices)
-    summary = {
-        "split": split, "items": len(dataset), "idm": ident["name"], "params": json.loads(ident["params"]),
-        "accuracy": float(metrics["accuracy"]), "accuracy_joints": float(metrics["accuracy/joints"]),
-        "accuracy_grippers": float(metrics["accuracy/grippers"]), "l1": float(metrics["l1"]),
-        "l1_per_joint": {name: float(metrics[f"l1/{i}"]) for i, name in enumerate(spec.action_names)},
-    }
-    path.write_text(json.dumps(summary, indent=2))
-    log.info("IDM %s accuracy %.3f, L1 %.4f (%s)", split, summary["accuracy"], summary["l1"], path)
-    return summary
 
 
 def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:

@@ -145,7 +145,12 @@ class VideoDataModule(_SourcesDataModule):
 
 
 class FrameDataModule(_SourcesDataModule):
-    """Single aggregated frames with their actions, for the inverse dynamics model."""
+    """Single aggregated frames with their actions, for the inverse dynamics model.
+
+    `eval_sources` names extra held-out splits ({name: {root}}, e.g. `unseen_background`): each is
+    validated next to the target's own held-out episodes (`val`), and `split_datasets()` gives
+    every split, the training one included, for the final summary (`vidar.idm.evaluate`).
+    """
 
     def __init__(
         self,
@@ -159,15 +164,56 @@ class FrameDataModule(_SourcesDataModule):
         seed: int = 0,
         embodiment: str = "aloha",
         augment: Mapping[str, Any] | None = None,
+        eval_sources: Mapping[str, Mapping[str, Any]] | None = None,
     ) -> None:
         super().__init__(sources, batch_size, num_workers, val_episodes, seed)
         self.height, self.width, self.stride, self.embodiment = height, width, stride, embodiment
         self.augment = FrameAugment.from_config(augment, embodiment)
+        self.eval_sources = {str(name): dict(source) for name, source in (eval_sources or {}).items()}
+        reserved = sorted(set(self.eval_sources) & {"train", "val"})
+        if reserved:
+            raise DataError(f"IDM evaluation split names {reserved} are reserved (train and val are the target's "
+                            "own); rename them in data.idm_eval")
+        missing = [name for name, source in self.eval_sources.items() if not source.get("root")]
+        if missing:
+            raise DataError(f"IDM evaluation splits {missing} have no `root` folder; give data.idm_eval.NAME.root")
+        self.eval_sets: dict[str, Dataset] = {}
 
     def _build(self, files: list[Path], source: dict[str, Any], train: bool) -> Dataset:
         """Every `stride`-th frame of the files; training items pass through `augment` ({color_jitter, flip})."""
         dataset = FrameDataset(files, self.height, self.width, embodiment=self.embodiment, stride=self.stride)
         return AugmentedDataset(dataset, self.augment) if train and self.augment is not None else dataset
+
+    def setup(self, stage: str | None = None) -> None:
+        """The target's train / val split, and every episode of each evaluation split (once)."""
+        super().setup(stage)
+        if len(self.eval_sets) == len(self.eval_sources):
+            return
+        for name, source in self.eval_sources.items():
+            self.eval_sets[name] = self._build(list_episodes(source["root"]), source, train=False)
+        log.info("IDM evaluation splits: %s", {name: len(d) for name, d in self.eval_sets.items()})
+
+    @property
+    def val_names(self) -> list[str]:
+        """The name of each validation dataloader, in order: `val` (when held out), then the evaluation splits."""
+        self.setup("fit")
+        return (["val"] if self.val_set is not None else []) + list(self.eval_sets)
+
+    def val_dataloader(self) -> DataLoader | list:
+        """The held-out target episodes, then one loader per evaluation split."""
+        self.setup("fit")
+        sets = ([self.val_set] if self.val_set is not None else []) + list(self.eval_sets.values())
+        loaders = [self._loader(d, shuffle=False) for d in sets]
+        return loaders[0] if len(loaders) == 1 else loaders
+
+    def split_datasets(self) -> dict[str, Dataset]:
+        """Every split by name, without augmentation: train, val (when held out), then the evaluation splits."""
+        self.setup("fit")
+        train = [getattr(d, "dataset", d) for d in self.train_sets]  # AugmentedDataset wraps the plain one
+        splits: dict[str, Dataset] = {"train": train[0] if len(train) == 1 else ConcatDataset(train)}
+        if self.val_set is not None:
+            splits["val"] = self.val_set
+        return splits | self.eval_sets
 
     def train_actions(self) -> Tensor:
         """All training actions float32 [N, action_dim], in item order, read without decoding a frame."""

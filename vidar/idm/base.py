@@ -20,8 +20,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from vidar.errors import DataError
+from vidar.errors import ConfigError, DataError
 from vidar.idm.normalization import ActionNormalizer
+
+#: inference precisions of `InverseDynamics.predict`
+PRECISIONS = ("32", "bf16")
 
 
 @dataclass
@@ -59,12 +62,22 @@ class InverseDynamics(nn.Module, ABC):
         return huber, {"huber": huber.detach()}
 
     @torch.no_grad()
-    def predict(self, frames: Tensor) -> Tensor:
-        """Real-unit actions [B, action_dim] for frames [B,3,H,W] in [-1,1], computed in eval mode."""
+    def predict(self, frames: Tensor, precision: str = "32") -> Tensor:
+        """Real-unit float32 actions [B, action_dim] for frames [B,3,H,W] in [-1,1], computed in eval mode.
+
+        Frames go through the network in channels-last layout (faster convolutions on CPU and GPU);
+        `precision="bf16"` runs it under bfloat16 autocast (about 2-3x faster again on CPUs with AMX,
+        see bench/bench_idm.py), the de-normalisation staying in float32.
+        """
+        if precision not in PRECISIONS:
+            raise ConfigError(f"IDM inference precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
         was_training = self.training
         self.eval()
         try:
-            return self.normalizer.denormalize(self(frames).actions)
+            frames = frames.contiguous(memory_format=torch.channels_last)
+            with torch.autocast(frames.device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+                actions = self(frames).actions
+            return self.normalizer.denormalize(actions.float())
         finally:
             self.train(was_training)
 

@@ -4,6 +4,10 @@ m = (1 + tanh(U(x))) / 2 in [0,1]^{HxW}; the regressor sees Round(m) * x, where 
 [-1,1] (so a masked pixel is 0, the mean colour). Round uses a straight-through estimator: the
 forward pass uses the hard mask, the backward pass the soft mask's gradient. The loss adds
 `mask_weight` * mean(m) to the Huber term on normalised actions (paper: lambda = 3e-3).
+
+`mask_stride` > 1 runs the U-Net on the frame average-pooled by that factor and upsamples its
+logits bilinearly to H x W: the mask stays full size, the U-Net costs about 1/stride^2 (the
+full-resolution levels dominate its time; bench/bench_idm.py measures both).
 """
 
 from __future__ import annotations
@@ -93,6 +97,7 @@ class MaskedIDM(InverseDynamics):
         action_dim: int = 14,
         mask_weight: float = 3e-3,
         open_bias: float = 1.0,
+        mask_stride: int = 1,
     ) -> None:
         super().__init__(action_dim)
         if depth not in DEPTHS:
@@ -102,17 +107,26 @@ class MaskedIDM(InverseDynamics):
             )
         if mask_weight < 0:
             raise ConfigError(f"idm.mask_weight={mask_weight} must be >= 0 (paper: 3e-3)")
-        self.depth, self.mask_weight = depth, float(mask_weight)
+        if int(mask_stride) < 1:
+            raise ConfigError(f"idm.params.mask_stride={mask_stride} must be a positive integer (1: full resolution)")
+        self.depth, self.mask_weight, self.mask_stride = depth, float(mask_weight), int(mask_stride)
         self.mask_net = MaskUNet(width=width, levels=levels, open_bias=open_bias)
         self.regressor = timm.create_model(f"resnet{depth}", pretrained=False, num_classes=action_dim)
 
     def forward(self, frames: Tensor) -> IDMOutput:
         """Frames [B,3,H,W] in [-1,1] -> normalised actions, with the soft and hard masks in aux."""
         self.check_frames(frames)
-        soft = (1 + torch.tanh(self.mask_net(frames))) / 2
+        soft = (1 + torch.tanh(self.mask_logits(frames))) / 2
         hard = straight_through_round(soft)
         actions = self.regressor(hard * frames)
         return IDMOutput(actions=actions, aux={"mask": soft, "hard_mask": hard})
+
+    def mask_logits(self, frames: Tensor) -> Tensor:
+        """U-Net logits [B,1,H,W], computed at 1/mask_stride of the frame's size and upsampled when stride > 1."""
+        if self.mask_stride == 1:
+            return self.mask_net(frames)
+        small = F.avg_pool2d(frames, self.mask_stride, ceil_mode=True)
+        return F.interpolate(self.mask_net(small), size=frames.shape[-2:], mode="bilinear", align_corners=False)
 
     def loss(self, output: IDMOutput, target_actions: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         """Huber on normalised actions + mask_weight * mean soft mask; logs both terms and the open fraction."""

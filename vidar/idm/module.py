@@ -94,20 +94,30 @@ class IDMModule(L.LightningModule):
             self.log(f"idm/train_{name}", value, batch_size=size)
         return loss
 
-    def validation_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
-        """Loss, accuracy (paper criterion), L1 and per-dimension L1 on real-unit actions."""
+    def validation_step(self, batch: dict[str, Tensor], batch_idx: int, dataloader_idx: int = 0) -> None:
+        """Loss, accuracy (paper criterion), L1 and per-dimension L1 on real-unit actions, per split.
+
+        The target's held-out episodes log `idm/val_*`; named evaluation splits (the datamodule's
+        `val_names`, e.g. `unseen_background`) log `idm/<name>_*`.
+        """
         frames, actions = batch["frame"], batch["action"]
         output = self.model(frames)
         loss, _ = self.model.loss(output, actions)
         pred = self.model.normalizer.denormalize(output.actions)
         metrics = action_metrics(pred, actions.to(pred.dtype), self.gripper_indices)
-        size = frames.shape[0]
-        self.log("idm/val_loss", loss, batch_size=size)
-        self.log("idm/val_accuracy", metrics.pop("accuracy"), prog_bar=True, batch_size=size)
-        self.log("idm/val_l1", metrics.pop("l1"), batch_size=size)
-        self.log_dict({f"idm/val_{k}": v for k, v in metrics.items()}, batch_size=size)
-        if batch_idx == 0 and "mask" in output.aux and self.mask_images > 0:
+        size, prefix = frames.shape[0], f"idm/{self._split_name(dataloader_idx)}_"
+        self.log(prefix + "accuracy", metrics.pop("accuracy"), prog_bar=dataloader_idx == 0, batch_size=size,
+                 add_dataloader_idx=False)
+        values = {"loss": loss, "l1": metrics.pop("l1"), **metrics}
+        self.log_dict({prefix + k: v for k, v in values.items()}, batch_size=size, add_dataloader_idx=False)
+        if batch_idx == 0 and dataloader_idx == 0 and "mask" in output.aux and self.mask_images > 0:
             self._mask_rows = mask_panel(frames[: self.mask_images], output.aux)
+
+    def _split_name(self, dataloader_idx: int) -> str:
+        """The datamodule's name for a validation dataloader (`val_names`); `val` without names."""
+        datamodule = getattr(self._trainer, "datamodule", None) if self._trainer is not None else None
+        names = getattr(datamodule, "val_names", None) or ["val"]
+        return names[dataloader_idx]
 
     def on_validation_epoch_end(self) -> None:
         """Write the mask picture of this validation (rank 0 only)."""

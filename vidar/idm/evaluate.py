@@ -1,0 +1,55 @@
+"""Score a trained IDM on every split by name (train, val, and the evaluation splits) into one summary."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from vidar.data.embodiment import EmbodimentSpec
+from vidar.idm.base import InverseDynamics
+from vidar.idm.metrics import action_metrics
+
+log = logging.getLogger(__name__)
+
+
+@torch.no_grad()
+def split_metrics(model: InverseDynamics, dataset: Dataset, spec: EmbodimentSpec, batch_size: int) -> dict[str, Any]:
+    """The paper's accuracy (and each half of it), L1 and per-joint L1 of `model` over every item of `dataset`."""
+    device = next(model.parameters()).device
+    preds, targets = [], []
+    for batch in DataLoader(dataset, batch_size=batch_size, shuffle=False):
+        preds.append(model.predict(batch["frame"].to(device)).cpu())
+        targets.append(batch["action"].float())
+    metrics = action_metrics(torch.cat(preds), torch.cat(targets), spec.gripper_indices)
+    return {
+        "items": len(dataset), "accuracy": float(metrics["accuracy"]),
+        "accuracy_joints": float(metrics["accuracy/joints"]), "accuracy_grippers": float(metrics["accuracy/grippers"]),
+        "l1": float(metrics["l1"]),
+        "l1_per_joint": {name: float(metrics[f"l1/{i}"]) for i, name in enumerate(spec.action_names)},
+    }
+
+
+def write_idm_summary(
+    model: InverseDynamics, splits: dict[str, Dataset], spec: EmbodimentSpec, path: Path, ident: dict[str, str],
+    batch_size: int = 64,
+) -> dict[str, Any]:
+    """Write `path` (idm/metrics.json): metrics under `splits.<name>`, and the headline split's at the top.
+
+    The headline split is `val` (held-out target episodes) when there is one, else `train`; its
+    figures are repeated at the top level, so readers of one split need not know the others.
+    """
+    results = {name: split_metrics(model, dataset, spec, batch_size) for name, dataset in splits.items()}
+    headline = "val" if "val" in results else "train"
+    if headline == "train":
+        log.warning("no validation episodes (data.val_episodes=0): the headline of %s is the training split", path)
+    summary = {"split": headline, "idm": ident["name"], "params": json.loads(ident["params"]),
+               **results[headline], "splits": results}
+    path.write_text(json.dumps(summary, indent=2))
+    for name, r in results.items():
+        log.info("IDM on %s: accuracy %.3f, L1 %.4f over %d frames", name, r["accuracy"], r["l1"], r["items"])
+    return summary
