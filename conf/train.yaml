@@ -26,6 +26,9 @@ video:               # the shared rectified-flow LightningModule (vidar.video.mo
   ema_decay: null                  # e.g. 0.999 keeps an EMA of the weights (Lightning's EMAWeightAveraging)
 
 hydra:
+  callbacks:
+    idm_summary:     # a multirun that trains IDMs ends with idm_summary.{csv,md,png} in its sweep folder
+      _target_: vidar.idm.sweep.IDMSweepSummary
   run:
     dir: outputs/train/${now:%Y-%m-%d_%H-%M-%S}
   sweep:

@@ -126,6 +126,7 @@ def test_two_value_multirun_produces_two_runs(run_cli, tmp_path):
     shifts = [json.loads((p / "video/finetune/stage.json").read_text()) and
               (p / "config.yaml").read_text() for p in runs]
     assert "timestep_shift: 1.0" in shifts[0] and "timestep_shift: 3.0" in shifts[1]
+    assert not (tmp_path / "idm_summary.md").exists()  # the IDM summary callback only acts on IDM runs
 
 
 def test_killed_training_resumes_from_its_checkpoint_at_the_same_step(cache_dir, tmp_path):
