@@ -53,10 +53,10 @@ def test_unknown_name_lists_the_available_ones():
 
 
 def test_unbuilt_names_fail_clearly_only_when_chosen():
-    factory = registry.load("backbone", "hunyuan")
+    factory = registry.load("reranker", "clip")
     with pytest.raises(PluginError, match="not built yet"):
         factory()
-    assert not registry.get_entry("backbone", "hunyuan").built
+    assert not registry.get_entry("reranker", "clip").built
     assert registry.get_entry("backbone", "tiny_dit").built
 
 

@@ -88,11 +88,6 @@ def test_unknown_plugin_on_the_command_line_is_one_line_and_exit_2(run_cli):
     assert "unknown backbone 'nope'; available: hunyuan, tiny_dit, wan22" in result.stderr
 
 
-def test_unbuilt_plugin_is_a_clear_error_with_exit_2(run_cli, tmp_path):
-    result = run_cli("train", "backbone=hunyuan", "target=video", f"hydra.run.dir={tmp_path}")
-    assert result.returncode == 2 and "not built yet" in result.stderr and "Traceback" not in result.stderr
-
-
 def test_usage_and_command_help(run_cli):
     usage = run_cli()
     assert usage.returncode == 0 and "train" in usage.stdout and "collect" in usage.stdout
@@ -108,7 +103,7 @@ def test_list_shows_every_builtin_and_its_state(run_cli):
     assert result.returncode == 0
     lines = {line.split()[1]: line for line in result.stdout.splitlines()[1:]}
     assert set(lines) >= {"tiny_dit", "wan22", "hunyuan", "resnet", "midm", "clip", "vlm", "heuristic"}
-    assert "not built yet" in lines["hunyuan"] and "available" in lines["tiny_dit"]
+    assert "not built yet" in lines["clip"] and "available" in lines["tiny_dit"] and "available" in lines["hunyuan"]
 
 
 def cli_tiny(*extra: str) -> list[str]:

@@ -7,7 +7,6 @@ from typing import Any, NoReturn
 from vidar.errors import PluginError
 
 _PLANNED = {
-    "hunyuan": "the HunyuanVideo adapter over diffusers (issue 5)",
     "clip": "the CLIP reranker",
     "vlm": "the vision-language-model reranker",
 }
@@ -24,6 +23,5 @@ def _not_built(name: str) -> Any:
     return factory
 
 
-hunyuan = _not_built("hunyuan")
 clip = _not_built("clip")
 vlm = _not_built("vlm")

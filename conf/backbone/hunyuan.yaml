@@ -1,7 +1,17 @@
-# Reserved: registered now, built by a later issue (python -m vidar list shows its state).
+# HunyuanVideo-I2V over diffusers (vidar.backbones.hunyuan): 16-channel VAE latents, LLaVA-Llama-3 + CLIP-L text,
+# first latent frame token-replaced by the clean observation. Real weights come from a local diffusers-format
+# folder (transformer/, vae/, text_encoder/, text_encoder_2/, tokenizer/, tokenizer_2/), e.g.
+# backbone.params.pretrained=/data/HunyuanVideo-I2V; backbone.params.preset=tiny builds a random-init model of
+# the same classes for CPU work. data.num_frames must be 4k+1 (e.g. 61), data.height / data.width divisible by 16.
 name: hunyuan
-params: {}
-optim:
+params:
+  preset: i2v_13b              # i2v_13b (local weights) or tiny (random init, offline tokenizers)
+  pretrained: null             # the local diffusers-format weights folder for i2v_13b
+  gradient_checkpointing: false
+  max_text_tokens: null        # null: 256 for i2v_13b (diffusers' HunyuanVideo default), 128 for tiny
+  dtype: float32               # transformer / text encoder weights: float32, bfloat16 or float16
+  embedded_guidance: 6.0       # the distilled transformer's embedded guidance (diffusers' I2V example value)
+optim:                         # the paper's HunyuanVideo fine-tuning values (pre-training: lr 1e-4)
   lr: 5.0e-5
   warmup_steps: 500
   weight_decay: 0.0

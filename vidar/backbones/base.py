@@ -18,21 +18,26 @@ from torch import Tensor, nn
 
 @dataclass
 class TextCondition:
-    """Encoded prompts: token embeddings [B, L, D] and a boolean mask [B, L] (True = real token)."""
+    """Encoded prompts: token embeddings [B, L, D], a boolean mask [B, L] (True = real token) and,
+    for backbones that also take one vector per prompt (HunyuanVideo's CLIP projection), `pooled` [B, P]."""
 
     tokens: Tensor
     mask: Tensor
+    pooled: Tensor | None = None
 
     def __len__(self) -> int:
         return self.tokens.shape[0]
 
     def repeat_interleave(self, repeats: int) -> TextCondition:
         """Each prompt `repeats` times in a row (for K candidates per prompt)."""
-        return TextCondition(self.tokens.repeat_interleave(repeats, 0), self.mask.repeat_interleave(repeats, 0))
+        pooled = None if self.pooled is None else self.pooled.repeat_interleave(repeats, 0)
+        return TextCondition(self.tokens.repeat_interleave(repeats, 0), self.mask.repeat_interleave(repeats, 0), pooled)
 
     @staticmethod
     def cat(first: TextCondition, second: TextCondition) -> TextCondition:
         """Concatenate along the batch, padding the shorter token axis."""
+        if (first.pooled is None) != (second.pooled is None):
+            raise ValueError("cannot concatenate text conditions with and without a pooled vector")
         length = max(first.tokens.shape[1], second.tokens.shape[1])
 
         def pad(c: TextCondition) -> TextCondition:
@@ -40,11 +45,13 @@ class TextCondition:
             if extra == 0:
                 return c
             return TextCondition(
-                nn.functional.pad(c.tokens, (0, 0, 0, extra)), nn.functional.pad(c.mask, (0, extra), value=False)
+                nn.functional.pad(c.tokens, (0, 0, 0, extra)), nn.functional.pad(c.mask, (0, extra), value=False),
+                c.pooled,
             )
 
         a, b = pad(first), pad(second)
-        return TextCondition(torch.cat([a.tokens, b.tokens]), torch.cat([a.mask, b.mask]))
+        pooled = None if a.pooled is None else torch.cat([a.pooled, b.pooled])
+        return TextCondition(torch.cat([a.tokens, b.tokens]), torch.cat([a.mask, b.mask]), pooled)
 
 
 class Backbone(nn.Module, ABC):

@@ -1,8 +1,10 @@
-"""Helpers shared by the diffusers-based backbones: offline loading of one model folder."""
+"""Helpers shared by the diffusers-based backbones: offline loading of one model folder, tiny tokenizers."""
 
 from __future__ import annotations
 
 import logging
+import string
+from collections.abc import Iterable
 from pathlib import Path
 from typing import TypeVar
 
@@ -10,12 +12,20 @@ import torch
 from diffusers.utils import is_accelerate_available
 from safetensors.torch import load_file
 from torch import nn
+from transformers import PreTrainedTokenizerFast
 
 from vidar.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
 Model = TypeVar("Model", bound=nn.Module)
+
+#: text the tiny tokenizers learn from: vidar's prompt template (`vidar.data.observation`) and task words
+PROMPT_CORPUS = (
+    "The whole scene is in a realistic, industrial art style with three views: a fixed rear camera, a movable "
+    "left arm camera, and a movable right arm camera. The aloha robot is currently performing the following "
+    "task: pick up the cube, place it in the box, transfer the block, insert the peg, open close push pull",
+)
 
 
 def load_diffusers_model(cls: type[Model], folder: Path, dtype: torch.dtype) -> Model:
@@ -45,3 +55,26 @@ def load_diffusers_model(cls: type[Model], folder: Path, dtype: torch.dtype) -> 
             module.to(torch.float32)
     log.info("loaded %s from %s without accelerate (config + %d safetensors files)", cls.__name__, folder, len(shards))
     return model.eval()
+
+
+def tiny_tokenizer(corpus: Iterable[str], special_tokens: list[str], template: str, vocab_size: int = 256,
+                   **special: str) -> PreTrainedTokenizerFast:
+    """A byte-pair tokenizer trained in memory on `corpus` over the printable ASCII alphabet (no file, offline).
+
+    `special_tokens` get the ids 0, 1, ... in order and are never split; `template` is the
+    post-processing of one sequence (e.g. "$A </s>" or "<bos> $A"); `special` names the roles
+    (pad_token, eos_token, ...) and other tokenizer options such as truncation_side.
+    """
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, trainers
+
+    tokenizer = Tokenizer(models.BPE(unk_token=special.get("unk_token")))
+    # newlines are words of their own, so a prompt template's prefix tokenizes the same alone or in full
+    newlines = pre_tokenizers.Split("\n", "isolated")
+    tokenizer.pre_tokenizer = pre_tokenizers.Sequence([newlines, pre_tokenizers.Metaspace()])
+    tokenizer.decoder = decoders.Metaspace()
+    trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=special_tokens,
+                                  initial_alphabet=[*string.printable, "\u2581"], show_progress=False)
+    tokenizer.train_from_iterator(corpus, trainer)
+    used = [(token, i) for i, token in enumerate(special_tokens) if token in template.split()]
+    tokenizer.post_processor = processors.TemplateProcessing(single=template, special_tokens=used)
+    return PreTrainedTokenizerFast(tokenizer_object=tokenizer, **special)

@@ -20,7 +20,6 @@ only the transformer trains.
 from __future__ import annotations
 
 import logging
-import string
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -31,7 +30,7 @@ from torch import Tensor, nn
 from transformers import AutoTokenizer, PreTrainedTokenizerBase, PreTrainedTokenizerFast, UMT5Config, UMT5EncoderModel
 
 from vidar.backbones.base import Backbone, TextCondition
-from vidar.backbones.diffusers_common import load_diffusers_model
+from vidar.backbones.diffusers_common import PROMPT_CORPUS, load_diffusers_model, tiny_tokenizer
 from vidar.errors import ConfigError
 from vidar.video import flow
 
@@ -60,32 +59,18 @@ TINY_TRANSFORMER = {**TI2V_5B_TRANSFORMER, "num_attention_heads": 2, "attention_
                     "freq_dim": 32, "ffn_dim": 32, "num_layers": 2, "rope_max_seq_len": 64}
 TINY_TEXT = {"d_model": 16, "d_kv": 8, "d_ff": 32, "num_layers": 1, "num_heads": 2,
              "relative_attention_num_buckets": 8, "relative_attention_max_distance": 32}
-TINY_TOKENIZER_CORPUS = (
-    "The whole scene is in a realistic, industrial art style with three views: a fixed rear camera, a movable "
-    "left arm camera, and a movable right arm camera. The aloha robot is currently performing the following "
-    "task: pick up the cube, place it in the box, transfer the block, insert the peg, open close push pull",
-)
 MAX_TEXT_TOKENS = {"ti2v_5b": 512, "tiny": 64}  # 512: diffusers' Wan2.2 pipelines' max_sequence_length
 
 
-def tiny_tokenizer(vocab_size: int = 256) -> PreTrainedTokenizerFast:
+def t5_tiny_tokenizer(vocab_size: int = 256) -> PreTrainedTokenizerFast:
     """A T5-style tokenizer (pad 0, eos 1, unk 2) trained in memory; keeps the end of long prompts."""
-    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, trainers
-
-    tokenizer = Tokenizer(models.BPE(unk_token="<unk>"))
-    tokenizer.pre_tokenizer = pre_tokenizers.Metaspace()
-    tokenizer.decoder = decoders.Metaspace()
-    trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=["<pad>", "</s>", "<unk>"],
-                                  initial_alphabet=[*string.printable, "\u2581"], show_progress=False)
-    tokenizer.train_from_iterator(TINY_TOKENIZER_CORPUS, trainer)
-    tokenizer.post_processor = processors.TemplateProcessing(single="$A </s>", special_tokens=[("</s>", 1)])
-    return PreTrainedTokenizerFast(tokenizer_object=tokenizer, pad_token="<pad>", eos_token="</s>",
-                                   unk_token="<unk>", truncation_side="left")
+    return tiny_tokenizer(PROMPT_CORPUS, ["<pad>", "</s>", "<unk>"], "$A </s>", vocab_size,
+                          pad_token="<pad>", eos_token="</s>", unk_token="<unk>", truncation_side="left")
 
 
 def tiny_components() -> tuple[WanTransformer3DModel, AutoencoderKLWan, UMT5EncoderModel, PreTrainedTokenizerBase]:
     """The tiny preset: diffusers' and transformers' own classes, random init, TI2V-5B layout."""
-    tokenizer = tiny_tokenizer()
+    tokenizer = t5_tiny_tokenizer()
     text_encoder = UMT5EncoderModel(UMT5Config(vocab_size=len(tokenizer), pad_token_id=0, eos_token_id=1, **TINY_TEXT))
     return WanTransformer3DModel(**TINY_TRANSFORMER), AutoencoderKLWan(**TINY_VAE), text_encoder, tokenizer
 
