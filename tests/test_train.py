@@ -168,3 +168,15 @@ def test_weights_of_another_model_are_refused_not_partially_loaded(tmp_path):
     assert all(torch.equal(before[k], v) for k, v in other.state_dict().items())
     load_weights(TinyDiT(dim=32, depth=1, heads=2, text_dim=16, text_layers=1), path,
                  {"name": "tiny_dit", "params": "small"})
+
+
+def test_resuming_a_checkpoint_of_another_backbone_is_a_clear_error(compose_config, tmp_path):
+    from conftest import TINY_DATA
+
+    train(compose_config("target=video", "stage=[finetune]", "callbacks.checkpoint.every_n_train_steps=1"), tmp_path)
+    (tmp_path / "video/finetune/weights.safetensors").unlink()  # as if the stage had been interrupted
+    other = compose_config(*TINY_DATA, "target=video", "stage=[finetune]", "backbone=wan22",
+                           "backbone.params.preset=tiny", "data.num_frames=5", "data.height=96", tiny=False)
+    with pytest.raises(ConfigError, match="is a checkpoint of .*tiny_dit.*start a new run folder"):
+        train(other, tmp_path)
+    assert (tmp_path / "video/finetune/checkpoints/last.ckpt").is_file()  # nothing was overwritten

@@ -77,13 +77,24 @@ def build_callbacks(cfg: DictConfig, checkpoint_dir: Path, ema_decay: float | No
     return callbacks
 
 
-def build_trainer(cfg: DictConfig, stage_dir: Path, max_steps: int, ema_decay: float | None = None) -> L.Trainer:
-    """A Lightning Trainer for one stage: logs, checkpoints and samples under `stage_dir`."""
+def build_trainer(
+    cfg: DictConfig, stage_dir: Path, max_steps: int, ema_decay: float | None = None, model: Any = None
+) -> L.Trainer:
+    """A Lightning Trainer for one stage: logs, checkpoints and samples under `stage_dir`.
+
+    A `trainer.strategy` node (trainer=ddp|fsdp|deepspeed) is built by `vidar.training.distributed`;
+    `model` is what FSDP wraps block by block (the backbone or the IDM).
+    """
+    from vidar.training.distributed import build_strategy
+
+    node = plain(cfg.trainer)
     overrides: dict[str, Any] = {"default_root_dir": str(stage_dir)}
-    if int(cfg.trainer.get("max_steps", -1)) < 0:
+    if int(node.get("max_steps", -1)) < 0:
         overrides["max_steps"] = int(max_steps)
+    if isinstance(node.get("strategy"), dict):
+        overrides["strategy"] = build_strategy(node.pop("strategy"), model)
     return instantiate(
-        cfg.trainer,
+        node,
         logger=build_logger(cfg, stage_dir),
         callbacks=build_callbacks(cfg, stage_dir / "checkpoints", ema_decay),
         **overrides,

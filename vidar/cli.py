@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import sys
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
 from vidar.errors import VidarError
+
+SUBMITIT = "hydra_plugins.hydra_submitit_launcher"  # conf/hydra/launcher/slurm.yaml extends its config
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("vidar.commands.train:train", "train the video model and/or the inverse dynamics model"),
@@ -105,9 +108,24 @@ def check_config_choice(group: str, override) -> None:
     values = list(override.sweep_string_iterator()) if override.is_sweep_override() else [override.value()]
     names = [n for v in values for n in (v if isinstance(v, list) else [v]) if isinstance(n, str)]
     choices = sorted({p.stem for folder in folders if folder.is_dir() for p in folder.glob("*.yaml")})
+    if group.startswith("hydra/") and not set(names) <= set(choices):  # Hydra's and its plugins' own, too
+        choices = sorted({*choices, *hydra_group_options(group)})
     for name in names:
         if name not in choices:
             raise ConfigError(f"unknown {group} '{name}'; choose one of: {', '.join(choices)}")
+    if group == "hydra/launcher" and "slurm" in names and importlib.util.find_spec(SUBMITIT) is None:
+        raise ConfigError('hydra/launcher=slurm needs hydra-submitit-launcher: pip install "vidar[slurm]"')
+
+
+def hydra_group_options(group: str) -> list[str]:
+    """The options Hydra itself knows for a group (e.g. hydra/launcher: basic, submitit_slurm ...)."""
+    from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    from vidar import paths
+
+    with initialize_config_dir(config_dir=str(paths.config_dir()), version_base="1.3"):
+        return GlobalHydra.instance().config_loader().get_group_options(group)
 
 
 def run_hydra(command: str, overrides: Sequence[str]) -> int:
@@ -123,6 +141,7 @@ def run_hydra(command: str, overrides: Sequence[str]) -> int:
 
     def hydra_task(cfg: DictConfig):
         run_dir = Path(HydraConfig.get().runtime.output_dir)
+        sys.argv = [saved[0], command, *overrides]  # Lightning's DDP launcher reruns this for the other ranks
         try:
             return task(cfg, run_dir)
         except VidarError as error:

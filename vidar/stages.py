@@ -48,9 +48,41 @@ class StageResult:
     skipped: bool
 
 
+IDENTITY_KEY = "vidar_identity"
+
+
 def checkpoint_step(path: Path) -> int:
     """The global step stored in a Lightning checkpoint."""
-    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    return int(torch.load(path, map_location="cpu", weights_only=True, mmap=True).get("global_step", 0))
+
+
+class StampIdentity(L.Callback):
+    """Writes what model a Lightning checkpoint belongs to (`identity`) into it, for `check_checkpoint`."""
+
+    def __init__(self, identity: dict[str, str]) -> None:
+        self.identity = identity
+
+    def on_save_checkpoint(self, trainer: L.Trainer, module: L.LightningModule, checkpoint: dict) -> None:
+        checkpoint[IDENTITY_KEY] = self.identity
+
+
+def check_checkpoint(path: Path, identity: dict[str, str]) -> int:
+    """The global step of a Lightning checkpoint of this stage; a checkpoint of another model is a ConfigError.
+
+    Resuming a run folder with another backbone (or IDM, or their params) would otherwise fail deep in
+    `load_state_dict` with a list of key names, or, for same-shaped models, load silently.
+    """
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception as exc:  # truncated or not a checkpoint at all
+        raise ConfigError(f"{path} is not a readable Lightning checkpoint ({exc}); move it away to restart "
+                          "the stage from its beginning") from exc
+    stored = checkpoint.get(IDENTITY_KEY)
+    if stored is not None and stored != identity:
+        raise ConfigError(
+            f"{path} is a checkpoint of {stored}, not of {identity}; resume with the config that made it "
+            "(same backbone / idm and params) or start a new run folder (another hydra.run.dir)"
+        )
     return int(checkpoint.get("global_step", 0))
 
 
@@ -100,19 +132,22 @@ def run_stage(
         load_weights(module, weights, identity)
         return StageResult(name, folder, weights, None, -1, skipped=True)
     last = folder / LAST
-    resume_step = checkpoint_step(last) if last.exists() else None
+    resume_step = check_checkpoint(last, identity) if last.exists() else None
     if resume_step is not None:
         log.info("stage %s: resuming from %s at step %d", name, last, resume_step)
     else:
         log.info("stage %s: starting in %s", name, folder)
     trainer = make_trainer(folder)
+    trainer.callbacks.append(StampIdentity(identity))
     trainer.fit(module, datamodule=datamodule, ckpt_path=str(last) if last.exists() else None)
     if trainer.interrupted:
         raise KeyboardInterrupt(f"stage {name} was interrupted; rerun the same command to resume from {last}")
     if trainer.limit_val_batches != 0 and not validated_at_end(trainer):  # the stage's final samples and loss
         trainer.validate(module, datamodule=datamodule, verbose=False)
-    save_weights(module, weights, identity)
-    summary = {"stage": name, "global_step": trainer.global_step, "resumed_from_step": resume_step,
-               "metrics": {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}}
-    (folder / "stage.json").write_text(json.dumps(summary, indent=2))
+    if trainer.is_global_zero:  # one writer under DDP; the other ranks wait until the weights exist
+        save_weights(module, weights, identity)
+        summary = {"stage": name, "global_step": trainer.global_step, "resumed_from_step": resume_step,
+                   "metrics": {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}}
+        (folder / "stage.json").write_text(json.dumps(summary, indent=2))
+    trainer.strategy.barrier("vidar-stage-saved")
     return StageResult(name, folder, weights, resume_step, trainer.global_step, skipped=False)

@@ -63,6 +63,9 @@ class Backbone(nn.Module, ABC):
 
     #: latent frames that hold the (clean) first observation
     condition_latent_frames: int = 1
+    #: True when encode / encode_text are frozen (never trained), so their outputs may be cached on disk
+    #: (`video.encoding_cache`, vidar.video.cache)
+    frozen_encoders: bool = False
 
     @abstractmethod
     def encode(self, video: Tensor) -> Tensor:

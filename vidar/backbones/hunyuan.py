@@ -163,6 +163,7 @@ class HunyuanBackbone(Backbone):
     """HunyuanVideo-I2V in vidar's convention: 16-channel scaled VAE latents, first latent frame token-replaced."""
 
     condition_latent_frames = 1
+    frozen_encoders = True  # the VAE and text encoders never train: video.encoding_cache may store their outputs
 
     def __init__(
         self,

@@ -95,6 +95,8 @@ class DiTBlock(nn.Module):
 class TinyDiT(Backbone):
     """A small DiT over pixels: identity latent codec, hashed-word text encoder, per-frame times."""
 
+    _no_split_modules = ["DiTBlock"]  # what trainer=fsdp wraps (and checkpoints) one by one
+
     def __init__(
         self,
         channels: int = 3,

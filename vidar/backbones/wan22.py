@@ -114,6 +114,7 @@ class Wan22Backbone(Backbone):
     """Wan2.2 TI2V in vidar's convention: 48-channel VAE latents, first latent frame clean at timestep 0."""
 
     condition_latent_frames = 1
+    frozen_encoders = True  # the VAE and text encoders never train: video.encoding_cache may store their outputs
 
     def __init__(
         self,

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
+from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
 
 from vidar import builders
@@ -16,6 +17,8 @@ from vidar.data.embodiment import get_embodiment
 from vidar.data.synthetic import ensure_synthetic_dataset
 from vidar.errors import ConfigError
 from vidar.stages import RUN_CONFIG, StageResult, run_stage
+from vidar.training.distributed import require_strategy
+from vidar.video.cache import EncodingCache, backbone_key
 from vidar.video.module import VideoDiffusionModule
 
 log = logging.getLogger(__name__)
@@ -28,7 +31,19 @@ GENERATORS = ("synthetic", "sim")
 
 
 def generate_source(root: Path, generate: dict[str, Any]) -> None:
-    """Make the missing episodes of a source: rendered synthetic ones, or scripted simulator demos."""
+    """Make the missing episodes of a source: rendered synthetic ones, or scripted simulator demos.
+
+    A lock file beside the folder makes concurrent processes (DDP ranks, SLURM tasks, parallel sweep
+    jobs sharing a cache) take turns: the first one generates, the others then find the episodes made.
+    """
+    from filelock import FileLock
+
+    root.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(str(root.parent / f".{root.name}.lock")):
+        _generate(root, generate)
+
+
+def _generate(root: Path, generate: dict[str, Any]) -> None:
     settings = dict(generate)
     kind = settings.pop("kind", "synthetic")
     if kind == "synthetic":
@@ -101,7 +116,22 @@ def video_module(cfg: DictConfig, backbone, stage: DictConfig) -> VideoDiffusion
         timestep_sampler=v.timestep_sampler, timestep_shift=v.timestep_shift, logit_mean=v.logit_mean,
         logit_std=v.logit_std, text_dropout=v.text_dropout, guidance_scale=v.guidance_scale,
         sample_steps=v.sample_steps, sample_shift=v.sample_shift, fps=cfg.data.fps, val_samples=v.val_samples,
+        encoding_cache=encoding_cache(cfg, backbone),
     )
+
+
+def encoding_cache(cfg: DictConfig, backbone) -> EncodingCache | None:
+    """The disk cache of latents and text embeddings that `video.encoding_cache` asks for (auto: frozen encoders)."""
+    setting = cfg.video.get("encoding_cache", "auto")
+    if setting not in ("auto", True, False):
+        raise ConfigError(f"video.encoding_cache must be auto, true or false, got {setting!r}")
+    if setting is False or (setting == "auto" and not backbone.frozen_encoders):
+        return None
+    if not backbone.frozen_encoders:
+        raise ConfigError(f"video.encoding_cache=true needs a backbone with frozen encoders; backbone="
+                          f"{cfg.backbone.name} trains its encoder, so its latents change: set video.encoding_cache=false")
+    node = builders.plain(cfg.backbone)
+    return EncodingCache(cfg.video.encoding_cache_dir, backbone_key(node), identity=node)
 
 
 def train_video(cfg: DictConfig, run_dir: Path) -> list[StageResult]:
@@ -117,7 +147,7 @@ def train_video(cfg: DictConfig, run_dir: Path) -> list[StageResult]:
         results.append(run_stage(
             name, module, datamodule, run_dir / "video" / name,
             lambda folder, steps=stage.max_steps: builders.build_trainer(
-                cfg, folder, steps, cfg.video.get("ema_decay")),
+                cfg, folder, steps, cfg.video.get("ema_decay"), model=backbone),
             identity(cfg.backbone),
         ))
     return results
@@ -147,11 +177,12 @@ def train_idm(cfg: DictConfig, run_dir: Path) -> StageResult:
     )
     result = run_stage(
         "idm", module, datamodule, run_dir / "idm",
-        lambda folder: builders.build_trainer(cfg, folder, settings.get("max_steps", 1000)),
+        lambda folder: builders.build_trainer(cfg, folder, settings.get("max_steps", 1000), model=model),
         identity(cfg.idm),
     )
-    write_idm_summary(model, datamodule.split_datasets(), spec, result.folder / "metrics.json", identity(cfg.idm),
-                      batch_size=datamodule.batch_size)
+    if rank_zero_only.rank == 0:
+        write_idm_summary(model, datamodule.split_datasets(), spec, result.folder / "metrics.json",
+                          identity(cfg.idm), batch_size=datamodule.batch_size)
     return result
 
 
@@ -159,6 +190,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     """Train what `cfg.target` names, in `run_dir`; returns (and writes) a summary."""
     if cfg.target not in TARGETS:
         raise ConfigError(f"target={cfg.target!r} is not one of {', '.join(TARGETS)}")
+    require_strategy(cfg.trainer.get("strategy"))
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     run_dir.mkdir(parents=True, exist_ok=True)
     summary: dict[str, Any] = {"target": cfg.target, "run_dir": str(run_dir)}
@@ -168,6 +200,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     if cfg.target in ("idm", "all"):
         r = train_idm(cfg, run_dir)
         summary["idm"] = r.__dict__ | {"folder": str(r.folder), "weights": str(r.weights)}
-    (run_dir / "train_summary.json").write_text(json.dumps(summary, indent=2))
-    OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=False)
+    if rank_zero_only.rank == 0:  # one writer under DDP
+        (run_dir / "train_summary.json").write_text(json.dumps(summary, indent=2))
+        OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=False)
     return summary

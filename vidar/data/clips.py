@@ -62,6 +62,12 @@ class _EpisodeStore:
                     "set data.instruction (or the source's `instruction`) to the task text"
                 )
         self._cached: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, str]] = {}
+        self.fingerprints = [self._fingerprint(path) for path in self.files]
+
+    def _fingerprint(self, path: Path) -> str:
+        """What the aggregated frames of `path` depend on: the file (path, size, mtime) and the layout."""
+        stat = path.stat()
+        return f"{path.resolve()}:{stat.st_size}:{stat.st_mtime_ns}:{self.height}x{self.width}:{self.embodiment}"
 
     def load(self, i: int, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
         """Frames uint8 [N,H,W,3], actions and qpos float32 [N,D], prompt for steps `indices` of file i."""
@@ -150,6 +156,7 @@ class ClipDataset(Dataset):
             "actions": torch.from_numpy(np.ascontiguousarray(action)),
             "qpos": torch.from_numpy(np.ascontiguousarray(qpos)),
             "frame_indices": torch.from_numpy(indices),
+            "clip_key": f"{self.store.fingerprints[file_idx]}|{','.join(map(str, indices.tolist()))}",
         }
 
 

@@ -13,6 +13,7 @@ from torch import Tensor
 
 from vidar.backbones.base import Backbone, TextCondition
 from vidar.training.checks import require_finite_loss
+from vidar.video.cache import EncodingCache
 from vidar.training.schedules import warmup_constant
 from vidar.video import flow
 from vidar.video.io import to_uint8_frames, write_mp4, write_strip
@@ -46,10 +47,12 @@ class VideoDiffusionModule(L.LightningModule):
         fps: float = 8.0,
         val_samples: int = 1,
         sample_dir: str | None = None,
+        encoding_cache: EncodingCache | None = None,
     ):
         super().__init__()
-        self.save_hyperparameters(ignore=["backbone"])
+        self.save_hyperparameters(ignore=["backbone", "encoding_cache"])
         self.backbone = backbone
+        self.encoding_cache = encoding_cache
 
     # --- conditioning --------------------------------------------------------------------------
 
@@ -72,11 +75,23 @@ class VideoDiffusionModule(L.LightningModule):
 
     # --- training ------------------------------------------------------------------------------
 
+    def encode_video(self, video: Tensor, clip_keys: Sequence[str] | None = None) -> Tensor:
+        """Latents of clips [B, T, 3, H, W]; read from the encoding cache when there is one and the clips have keys."""
+        if self.encoding_cache is None or clip_keys is None:
+            return self.backbone.encode(video)
+        return self.encoding_cache.latents(self.backbone, video, clip_keys)
+
+    def encode_text(self, prompts: Sequence[str]) -> TextCondition:
+        """Text conditioning of prompts, through the encoding cache when there is one."""
+        if self.encoding_cache is None:
+            return self.backbone.encode_text(list(prompts))
+        return self.encoding_cache.text(self.backbone, list(prompts))
+
     def flow_loss(self, video: Tensor, prompts: Sequence[str], t: Tensor | None = None,
-                  noise: Tensor | None = None) -> Tensor:
+                  noise: Tensor | None = None, clip_keys: Sequence[str] | None = None) -> Tensor:
         """Rectified-flow loss of one batch; conditioning frames are neither noised nor in the loss."""
-        latents = self.backbone.encode(video)
-        text = self.backbone.encode_text(list(prompts))
+        latents = self.encode_video(video, clip_keys)
+        text = self.encode_text(prompts)
         noise = torch.randn_like(latents) if noise is None else noise
         if t is None:
             hp = self.hparams
@@ -88,7 +103,7 @@ class VideoDiffusionModule(L.LightningModule):
         return flow.flow_loss(velocity, noise, latents, self.generated_mask(latents))
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
-        loss = self.flow_loss(batch["video"], self.drop_text(batch["prompt"]))
+        loss = self.flow_loss(batch["video"], self.drop_text(batch["prompt"]), clip_keys=batch.get("clip_key"))
         require_finite_loss(loss, self.global_step, "video")
         self.log("train/loss", loss, prog_bar=True, batch_size=batch["video"].shape[0])
         return loss
@@ -98,8 +113,9 @@ class VideoDiffusionModule(L.LightningModule):
         generator = torch.Generator().manual_seed(batch_idx)
         b = video.shape[0]
         t = ((torch.arange(b) + 0.5) / b).to(video.device)  # fixed times: a comparable number each epoch
-        noise = torch.randn(self.backbone.encode(video).shape, generator=generator).to(video)
-        loss = self.flow_loss(video, batch["prompt"], t=t, noise=noise)
+        keys = batch.get("clip_key")
+        noise = torch.randn(self.encode_video(video, keys).shape, generator=generator).to(video)
+        loss = self.flow_loss(video, batch["prompt"], t=t, noise=noise, clip_keys=keys)
         self.log("val/loss", loss, prog_bar=True, batch_size=b)
         if batch_idx == 0 and self.trainer.is_global_zero and self.hparams.val_samples > 0:
             self.write_samples(batch)
@@ -142,10 +158,10 @@ class VideoDiffusionModule(L.LightningModule):
         shape = (condition.shape[1], backbone.latent_frames(num_frames), *condition.shape[3:])
         noise = flow.seeded_noise(shape, list(seeds) * b, device=first_frames.device, dtype=condition.dtype)
 
-        text = backbone.encode_text(list(prompts)).repeat_interleave(k)
+        text = self.encode_text(prompts).repeat_interleave(k)
         guided = scale != 1.0
         if guided:
-            text = TextCondition.cat(text, backbone.encode_text([""] * (b * k)))
+            text = TextCondition.cat(text, self.encode_text([""] * (b * k)))
 
         def velocity(x: Tensor, t: Tensor) -> Tensor:
             times = self.frame_times(t, x.shape[2])
