@@ -127,7 +127,7 @@ def test_cli_trains_the_tiny_preset_on_cpu(run_cli, tmp_path):
     from conftest import TINY_DATA
 
     overrides = [o for o in TINY_DATA if not o.startswith(("data.num_frames", "data.height", "data.width"))]
-    result = run_cli("train", "backbone=wan22", "backbone.params.preset=tiny", "target=video", "stage=[finetune]",
+    result = run_cli("train", "backbone=wan22", "backbone.preset=tiny", "target=video", "stage=[finetune]",
                      *overrides, f"data.num_frames={FRAMES}", f"data.height={HEIGHT}", f"data.width={WIDTH}",
                      "trainer.max_steps=2", f"hydra.run.dir={tmp_path}")
     assert result.returncode == 0, result.stderr[-3000:]

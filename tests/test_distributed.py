@@ -70,7 +70,7 @@ def test_fsdp_preset_wraps_the_blocks_each_backbone_names(compose_config):
     assert wrapped(strategy.kwargs["auto_wrap_policy"]) == {"DiTBlock"}
     assert wrapped(strategy._activation_checkpointing_kwargs["auto_wrap_policy"]) == {"DiTBlock"}
 
-    cfg = compose_config("trainer=fsdp", "backbone=wan22", "backbone.params.preset=tiny",
+    cfg = compose_config("trainer=fsdp", "backbone=wan22", "backbone.preset=tiny",
                          "trainer.strategy.sharding_strategy=HYBRID_SHARD", tiny=False)
     strategy = build_strategy(builders.plain(cfg.trainer.strategy), builders.build_backbone(cfg.backbone))
     assert wrapped(strategy.kwargs["auto_wrap_policy"]) == {"WanTransformerBlock", "UMT5Block"}  # the DiT's blocks and the text encoder's

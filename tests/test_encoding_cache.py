@@ -112,7 +112,7 @@ def test_auto_turns_the_cache_on_for_frozen_encoders_only(compose_config, tmp_pa
 
     cfg = compose_config(f"video.encoding_cache_dir={tmp_path}")
     assert encoding_cache(cfg, builders.build_backbone(cfg.backbone)) is None  # tiny_dit trains in pixels
-    cfg = compose_config("backbone=wan22", "backbone.params.preset=tiny", f"video.encoding_cache_dir={tmp_path}",
+    cfg = compose_config("backbone=wan22", "backbone.preset=tiny", f"video.encoding_cache_dir={tmp_path}",
                          tiny=False)
     cache = encoding_cache(cfg, Wan22Backbone(preset="tiny"))
     assert isinstance(cache, EncodingCache) and (cache.root / "backbone.json").is_file()

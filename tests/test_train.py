@@ -176,7 +176,7 @@ def test_resuming_a_checkpoint_of_another_backbone_is_a_clear_error(compose_conf
     train(compose_config("target=video", "stage=[finetune]", "callbacks.checkpoint.every_n_train_steps=1"), tmp_path)
     (tmp_path / "video/finetune/weights.safetensors").unlink()  # as if the stage had been interrupted
     other = compose_config(*TINY_DATA, "target=video", "stage=[finetune]", "backbone=wan22",
-                           "backbone.params.preset=tiny", "data.num_frames=5", "data.height=96", tiny=False)
+                           "backbone.preset=tiny", "data.num_frames=5", "data.height=96", tiny=False)
     with pytest.raises(ConfigError, match="is a checkpoint of .*tiny_dit.*start a new run folder"):
         train(other, tmp_path)
     assert (tmp_path / "video/finetune/checkpoints/last.ckpt").is_file()  # nothing was overwritten

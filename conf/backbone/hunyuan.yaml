@@ -1,12 +1,14 @@
 # HunyuanVideo-I2V over diffusers (vidar.backbones.hunyuan): 16-channel VAE latents, LLaVA-Llama-3 + CLIP-L text,
 # first latent frame token-replaced by the clean observation. Real weights come from a local diffusers-format
 # folder (transformer/, vae/, text_encoder/, text_encoder_2/, tokenizer/, tokenizer_2/), e.g.
-# backbone.params.pretrained=/data/HunyuanVideo-I2V; backbone.params.preset=tiny builds a random-init model of
+# backbone.pretrained=/data/HunyuanVideo-I2V; backbone.preset=tiny builds a random-init model of
 # the same classes for CPU work. data.num_frames must be 4k+1 (e.g. 61), data.height / data.width divisible by 16.
 name: hunyuan
+preset: i2v_13b                # i2v_13b (local weights) or tiny (random init, offline tokenizers)
+pretrained: null               # the local diffusers-format weights folder for i2v_13b
 params:
-  preset: i2v_13b              # i2v_13b (local weights) or tiny (random init, offline tokenizers)
-  pretrained: null             # the local diffusers-format weights folder for i2v_13b
+  preset: ${backbone.preset}
+  pretrained: ${backbone.pretrained}
   gradient_checkpointing: false
   max_text_tokens: null        # null: 256 for i2v_13b (diffusers' HunyuanVideo default), 128 for tiny
   dtype: float32               # transformer / text encoder weights: float32, bfloat16 or float16

@@ -1,11 +1,13 @@
 # Wan2.2 TI2V-5B over diffusers (vidar.backbones.wan22): 48-channel VAE latents, UMT5 text, first frame clean.
 # Real weights come from a local diffusers-format folder (transformer/, vae/, text_encoder/, tokenizer/),
-# e.g. backbone.params.pretrained=/data/Wan2.2-TI2V-5B-Diffusers; backbone.params.preset=tiny builds a
+# e.g. backbone.pretrained=/data/Wan2.2-TI2V-5B-Diffusers; backbone.preset=tiny builds a
 # random-init model of the same classes for CPU work. data.num_frames must be 4k+1 (e.g. 61).
 name: wan22
+preset: ti2v_5b                # ti2v_5b (local weights) or tiny (random init, offline tokenizer)
+pretrained: null               # the local diffusers-format weights folder for ti2v_5b
 params:
-  preset: ti2v_5b              # ti2v_5b (local weights) or tiny (random init, offline tokenizer)
-  pretrained: null             # the local diffusers-format weights folder for ti2v_5b
+  preset: ${backbone.preset}
+  pretrained: ${backbone.pretrained}
   gradient_checkpointing: false
   max_text_tokens: null        # null: 512 for ti2v_5b (diffusers' Wan2.2 default), 64 for tiny
   dtype: float32               # transformer / text encoder weights: float32, bfloat16 or float16

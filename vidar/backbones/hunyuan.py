@@ -18,9 +18,9 @@ conditions the model through the replaced first-frame tokens. The pooled CLIP ve
 The distilled I2V transformer embeds a guidance value (`guidance_embeds`); it gets the fixed
 `embedded_guidance` (x 1000, as diffusers' pipeline passes it) in training and sampling alike.
 
-Presets (`backbone.params.preset`):
+Presets (`backbone.preset`):
 - `i2v_13b`: the real model, loaded offline from a local diffusers-format folder
-  (`backbone.params.pretrained=PATH`, e.g. a copy of hunyuanvideo-community/HunyuanVideo-I2V) with the
+  (`backbone.pretrained=PATH`, e.g. a copy of hunyuanvideo-community/HunyuanVideo-I2V) with the
   subfolders transformer/, vae/, text_encoder/, text_encoder_2/, tokenizer/ and tokenizer_2/.
 - `tiny`: the same classes with random weights and tiny widths, for CPU work and tests; both
   tokenizers are byte-pair tokenizers trained in memory (Llama-3 and CLIP special tokens), no file.
@@ -123,11 +123,11 @@ def tiny_components() -> Parts:
 def layout_help(folder: Any) -> str:
     """What `preset=i2v_13b` expects on disk, and how to pick the tiny preset instead."""
     return (
-        f"backbone.params.pretrained={folder} must be a local diffusers-format HunyuanVideo-I2V folder "
+        f"backbone.pretrained={folder} must be a local diffusers-format HunyuanVideo-I2V folder "
         "(e.g. a download of hunyuanvideo-community/HunyuanVideo-I2V, the token_replace variant) holding "
         "transformer/ (HunyuanVideoTransformer3DModel), vae/ (AutoencoderKLHunyuanVideo), text_encoder/ "
         "(LlavaForConditionalGeneration), text_encoder_2/ (CLIPTextModel), tokenizer/ and tokenizer_2/; nothing "
-        "is downloaded. For a small random-init model on CPU use backbone.params.preset=tiny"
+        "is downloaded. For a small random-init model on CPU use backbone.preset=tiny"
     )
 
 
@@ -176,7 +176,7 @@ class HunyuanBackbone(Backbone):
     ):
         super().__init__()
         if preset not in PRESETS:
-            raise ConfigError(f"backbone.params.preset must be one of {', '.join(PRESETS)}, got {preset!r}")
+            raise ConfigError(f"backbone.preset must be one of {', '.join(PRESETS)}, got {preset!r}")
         if dtype not in DTYPES:
             raise ConfigError(f"backbone.params.dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
         parts = tiny_components() if preset == "tiny" else pretrained_components(pretrained, DTYPES[dtype])

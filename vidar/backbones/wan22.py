@@ -5,9 +5,9 @@ latent frame and its tokens get diffusers timestep 0 (per-token timesteps, `expa
 the shared module keeps that frame clean (t = 1) and out of the loss. Latents are normalised with
 the VAE config's `latents_mean` / `latents_std` exactly as diffusers' Wan pipelines do.
 
-Presets (`backbone.params.preset`):
+Presets (`backbone.preset`):
 - `ti2v_5b`: the real model, loaded offline from a local diffusers-format folder
-  (`backbone.params.pretrained=PATH`, e.g. a copy of Wan-AI/Wan2.2-TI2V-5B-Diffusers) with the
+  (`backbone.pretrained=PATH`, e.g. a copy of Wan-AI/Wan2.2-TI2V-5B-Diffusers) with the
   subfolders transformer/, vae/, text_encoder/ and tokenizer/.
 - `tiny`: the same classes with random weights and tiny widths, for CPU work and tests. Its
   tokenizer is a byte-pair tokenizer trained in memory (with the `tokenizers` library) on vidar's
@@ -78,10 +78,10 @@ def tiny_components() -> tuple[WanTransformer3DModel, AutoencoderKLWan, UMT5Enco
 def layout_help(folder: Any) -> str:
     """What `preset=ti2v_5b` expects on disk, and how to pick the tiny preset instead."""
     return (
-        f"backbone.params.pretrained={folder} must be a local diffusers-format Wan2.2 TI2V-5B folder "
+        f"backbone.pretrained={folder} must be a local diffusers-format Wan2.2 TI2V-5B folder "
         "(e.g. a download of Wan-AI/Wan2.2-TI2V-5B-Diffusers) holding transformer/ (WanTransformer3DModel), "
         "vae/ (AutoencoderKLWan), text_encoder/ (UMT5EncoderModel) and tokenizer/; nothing is downloaded. "
-        "For a small random-init model on CPU use backbone.params.preset=tiny"
+        "For a small random-init model on CPU use backbone.preset=tiny"
     )
 
 
@@ -126,7 +126,7 @@ class Wan22Backbone(Backbone):
     ):
         super().__init__()
         if preset not in PRESETS:
-            raise ConfigError(f"backbone.params.preset must be one of {', '.join(PRESETS)}, got {preset!r}")
+            raise ConfigError(f"backbone.preset must be one of {', '.join(PRESETS)}, got {preset!r}")
         if dtype not in DTYPES:
             raise ConfigError(f"backbone.params.dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
         if preset == "tiny":
