@@ -45,11 +45,15 @@ def test_text_is_the_prompt_cropped_out_of_the_template_plus_the_pooled_clip_vec
     torch.testing.assert_close(both.pooled, text.pooled[[0, 1, 0, 0, 1, 1]])
 
 
-def test_num_frames_must_be_4k_plus_1_and_sizes_divisible_by_16(tiny):
-    with pytest.raises(ConfigError, match=r"data.num_frames = 4k\+1"):
-        tiny.latent_frames(4)
-    with pytest.raises(ConfigError, match="divisible by 16"):
-        tiny.encode(torch.zeros(1, FRAMES, 3, 40, 32))
+def test_clips_off_the_vae_grid_are_padded_with_a_warning(tiny, caplog, monkeypatch):
+    from vidar.backbones import diffusers_common
+
+    monkeypatch.setattr(diffusers_common, "_WARNED", set())  # each padding warns once per process
+    assert tiny.latent_frames(4) == tiny.latent_frames(5) == 2 and tiny.latent_frames(6) == 3
+    with caplog.at_level("WARNING"):
+        latents = tiny.encode(torch.zeros(1, 4, 3, 40, 32))
+    assert latents.shape == (1, 16, 2, 48 // 8, 32 // 8)
+    assert "4 frames to 5" in caplog.text and "40x32 to 48x32" in caplog.text and "data.num_frames=5" in caplog.text
 
 
 def test_one_timestep_per_sample_and_a_clean_first_frame(tiny):

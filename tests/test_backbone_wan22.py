@@ -31,11 +31,26 @@ def test_tiny_preset_builds_offline_with_the_ti2v_5b_layout(tiny):
     assert tiny.velocity(latents, times, text).shape == latents.shape
 
 
-def test_num_frames_must_be_4k_plus_1_and_sizes_divisible(tiny):
-    with pytest.raises(ConfigError, match=r"data.num_frames = 4k\+1"):
-        tiny.latent_frames(4)
-    with pytest.raises(ConfigError, match="data.height divisible by 32"):
-        tiny.encode(torch.zeros(1, FRAMES, 3, 48, 32))
+def test_clips_off_the_vae_grid_are_padded_and_generation_crops_back(tiny, caplog, monkeypatch):
+    from vidar.backbones import diffusers_common
+    from vidar.backbones.diffusers_common import pad_to_grid
+
+    monkeypatch.setattr(diffusers_common, "_WARNED", set())  # each padding warns once per process
+
+    assert tiny.latent_frames(8) == tiny.latent_frames(9) == 3
+    clip = torch.rand(1, 8, 3, 72, 64) * 2 - 1  # the embedded default's clips
+    padded = pad_to_grid(clip, 4, (32, 32), "test")
+    assert padded.shape == (1, 9, 3, 96, 64)
+    torch.testing.assert_close(padded[:, :8, :, :72], clip)  # the clip itself is untouched
+    torch.testing.assert_close(padded[:, 8], padded[:, 7])  # the last frame repeats
+    torch.testing.assert_close(padded[:, :8, :, 72:], clip[:, :, :, -1:].expand(-1, -1, -1, 24, -1))  # edges too
+    with caplog.at_level("WARNING"):
+        latents = tiny.encode(clip)
+    assert latents.shape == (1, 48, 3, 6, 4)
+    assert "8 frames to 9" in caplog.text and "data.num_frames=9" in caplog.text and "data.height=96" in caplog.text
+    module = VideoDiffusionModule(tiny, sample_steps=1, guidance_scale=1.0)
+    video = module.generate(clip[:, 0], ["pick up the cube"], num_frames=8, seeds=[0, 1])
+    assert video.shape == (1, 2, 8, 3, 72, 64)
 
 
 def test_first_frame_tokens_get_timestep_zero_and_others_the_converted_time(tiny):

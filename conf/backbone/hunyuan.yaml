@@ -2,7 +2,8 @@
 # first latent frame token-replaced by the clean observation. Real weights come from a local diffusers-format
 # folder (transformer/, vae/, text_encoder/, text_encoder_2/, tokenizer/, tokenizer_2/), e.g.
 # backbone.pretrained=/data/HunyuanVideo-I2V; backbone.preset=tiny builds a random-init model of
-# the same classes for CPU work. data.num_frames must be 4k+1 (e.g. 61), data.height / data.width divisible by 16.
+# the same classes for CPU work. data.num_frames should be 4k+1 (e.g. 61), data.height /
+# data.width multiples of 16; other clips are padded (repeated last frame / edges) with a warning.
 name: hunyuan
 preset: i2v_13b                # i2v_13b (local weights) or tiny (random init, offline tokenizers)
 pretrained: null               # the local diffusers-format weights folder for i2v_13b

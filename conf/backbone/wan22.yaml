@@ -1,7 +1,8 @@
 # Wan2.2 TI2V-5B over diffusers (vidar.backbones.wan22): 48-channel VAE latents, UMT5 text, first frame clean.
 # Real weights come from a local diffusers-format folder (transformer/, vae/, text_encoder/, tokenizer/),
 # e.g. backbone.pretrained=/data/Wan2.2-TI2V-5B-Diffusers; backbone.preset=tiny builds a
-# random-init model of the same classes for CPU work. data.num_frames must be 4k+1 (e.g. 61).
+# random-init model of the same classes for CPU work. data.num_frames should be 4k+1 (e.g. 61) and sides
+# multiples of 32; other clips are padded (repeated last frame / edges) with a warning.
 name: wan22
 preset: ti2v_5b                # ti2v_5b (local weights) or tiny (random init, offline tokenizer)
 pretrained: null               # the local diffusers-format weights folder for ti2v_5b

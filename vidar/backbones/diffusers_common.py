@@ -11,7 +11,7 @@ from typing import TypeVar
 import torch
 from diffusers.utils import is_accelerate_available
 from safetensors.torch import load_file
-from torch import nn
+from torch import Tensor, nn
 from transformers import PreTrainedTokenizerFast
 
 from vidar.errors import ConfigError
@@ -78,3 +78,42 @@ def tiny_tokenizer(corpus: Iterable[str], special_tokens: list[str], template: s
     used = [(token, i) for i, token in enumerate(special_tokens) if token in template.split()]
     tokenizer.post_processor = processors.TemplateProcessing(single=template, special_tokens=used)
     return PreTrainedTokenizerFast(tokenizer_object=tokenizer, **special)
+
+
+_WARNED: set[tuple[str, str]] = set()
+
+
+def grid_frames(num_frames: int, temporal_stride: int) -> int:
+    """The smallest frame count >= num_frames that a causal video VAE takes: temporal_stride * k + 1."""
+    if num_frames < 1:
+        raise ConfigError(f"data.num_frames must be positive, got {num_frames}")
+    return -(-(num_frames - 1) // temporal_stride) * temporal_stride + 1
+
+
+def pad_to_grid(video: Tensor, temporal_stride: int, size_multiple: tuple[int, int], name: str) -> Tensor:
+    """Clips [B, T, 3, H, W] padded to T = temporal_stride*k+1 and H, W to multiples of size_multiple.
+
+    The last frame and the bottom / right edge are repeated (what the VAE sees continues the clip);
+    generation crops the decoded video back to the clip's own size (`VideoDiffusionModule.generate`).
+    Each padding is reported once, with the data setting that needs none.
+    """
+    frames, height, width = video.shape[1], video.shape[3], video.shape[4]
+    mh, mw = size_multiple
+    target = (grid_frames(frames, temporal_stride), -(-height // mh) * mh, -(-width // mw) * mw)
+    if target == (frames, height, width):
+        return video
+    notes = []
+    if target[0] != frames:
+        notes.append(f"{frames} frames to {target[0]} (last frame repeated; data.num_frames={target[0]} needs none)")
+    if target[1:] != (height, width):
+        notes.append(f"{height}x{width} to {target[1]}x{target[2]} (edges repeated; data.height={target[1]} "
+                     f"data.width={target[2]} need none)")
+    for note in notes:
+        if (name, note) not in _WARNED:
+            _WARNED.add((name, note))
+            log.warning("backbone=%s pads clips from %s", name, note)
+    b, t, c = video.shape[:3]
+    flat = video.reshape(b, t * c, height, width)
+    flat = nn.functional.pad(flat, (0, target[2] - width, 0, target[1] - height), mode="replicate")
+    video = flat.reshape(b, t, c, target[1], target[2])
+    return torch.cat([video, video[:, -1:].expand(-1, target[0] - frames, -1, -1, -1)], dim=1)

@@ -53,7 +53,13 @@ from transformers import (
 )
 
 from vidar.backbones.base import Backbone, TextCondition
-from vidar.backbones.diffusers_common import PROMPT_CORPUS, load_diffusers_model, tiny_tokenizer
+from vidar.backbones.diffusers_common import (
+    PROMPT_CORPUS,
+    grid_frames,
+    load_diffusers_model,
+    pad_to_grid,
+    tiny_tokenizer,
+)
 from vidar.errors import ConfigError
 from vidar.video import flow
 
@@ -234,33 +240,23 @@ class HunyuanBackbone(Backbone):
     # --- shapes --------------------------------------------------------------------------------
 
     def latent_frames(self, num_frames: int) -> int:
-        """(T - 1) // 4 + 1: the causal HunyuanVideo VAE keeps the first frame and compresses the rest 4x."""
-        self._check_frames(num_frames)
-        return (num_frames - 1) // self.temporal_stride + 1
+        """(T - 1) // 4 + 1 for T padded to 4k+1: the causal VAE keeps the first frame and compresses the rest 4x."""
+        return (grid_frames(num_frames, self.temporal_stride) - 1) // self.temporal_stride + 1
 
-    def _check_frames(self, num_frames: int) -> None:
-        if num_frames < 1 or (num_frames - 1) % self.temporal_stride:
-            raise ConfigError(
-                f"backbone=hunyuan needs data.num_frames = {self.temporal_stride}k+1 (1, 5, 9, ..., 61, 129), "
-                f"got {num_frames}"
-            )
-
-    def _check_size(self, height: int, width: int) -> None:
-        patch = self.transformer.config.patch_size
-        stride = self.spatial_stride * patch
-        if height % stride or width % stride:
-            raise ConfigError(
-                f"backbone=hunyuan needs data.height and data.width divisible by {stride} (VAE stride "
-                f"{self.spatial_stride} x patch {patch}x{patch}), got {height}x{width}"
-            )
+    def size_multiple(self) -> tuple[int, int]:
+        """Height and width multiples the VAE and the transformer's patches need (16 x 16)."""
+        stride = self.spatial_stride * self.transformer.config.patch_size
+        return stride, stride
 
     # --- latent codec --------------------------------------------------------------------------
 
     @torch.no_grad()
     def encode(self, video: Tensor) -> Tensor:
-        """Pixels [B, T, 3, H, W] in [-1, 1] -> scaled latents [B, 16, (T-1)//4+1, H/8, W/8]."""
-        self._check_frames(video.shape[1])
-        self._check_size(video.shape[3], video.shape[4])
+        """Pixels [B, T, 3, H, W] in [-1, 1] -> scaled latents [B, 16, (T-1)//4+1, H/8, W/8].
+
+        Clips of other sizes are padded to 4k+1 frames and multiples of 16 first (`pad_to_grid`).
+        """
+        video = pad_to_grid(video, self.temporal_stride, self.size_multiple(), "hunyuan")
         pixels = video.permute(0, 2, 1, 3, 4).to(self.vae.dtype)
         latents = self.vae.encode(pixels).latent_dist.mode()
         return (latents.float() * self.scaling_factor).to(video.dtype)

@@ -30,7 +30,13 @@ from torch import Tensor, nn
 from transformers import AutoTokenizer, PreTrainedTokenizerBase, PreTrainedTokenizerFast, UMT5Config, UMT5EncoderModel
 
 from vidar.backbones.base import Backbone, TextCondition
-from vidar.backbones.diffusers_common import PROMPT_CORPUS, load_diffusers_model, tiny_tokenizer
+from vidar.backbones.diffusers_common import (
+    PROMPT_CORPUS,
+    grid_frames,
+    load_diffusers_model,
+    pad_to_grid,
+    tiny_tokenizer,
+)
 from vidar.errors import ConfigError
 from vidar.video import flow
 
@@ -175,33 +181,23 @@ class Wan22Backbone(Backbone):
     # --- shapes --------------------------------------------------------------------------------
 
     def latent_frames(self, num_frames: int) -> int:
-        """(T - 1) // 4 + 1: the Wan VAE keeps the first frame and compresses the rest 4x in time."""
-        self._check_frames(num_frames)
-        return (num_frames - 1) // self.temporal_stride + 1
+        """(T - 1) // 4 + 1 for T padded to 4k+1: the Wan VAE keeps the first frame and compresses the rest 4x."""
+        return (grid_frames(num_frames, self.temporal_stride) - 1) // self.temporal_stride + 1
 
-    def _check_frames(self, num_frames: int) -> None:
-        if num_frames < 1 or (num_frames - 1) % self.temporal_stride:
-            raise ConfigError(
-                f"backbone=wan22 needs data.num_frames = {self.temporal_stride}k+1 (1, 5, 9, ..., 61, 121), "
-                f"got {num_frames}"
-            )
-
-    def _check_size(self, height: int, width: int) -> None:
+    def size_multiple(self) -> tuple[int, int]:
+        """Height and width multiples the VAE and the transformer's patches need (32 x 32 for TI2V-5B)."""
         _, ph, pw = self.transformer.config.patch_size
-        sh, sw = self.spatial_stride * ph, self.spatial_stride * pw
-        if height % sh or width % sw:
-            raise ConfigError(
-                f"backbone=wan22 needs data.height divisible by {sh} and data.width by {sw} (VAE stride "
-                f"{self.spatial_stride} x patch {ph}x{pw}), got {height}x{width}"
-            )
+        return self.spatial_stride * ph, self.spatial_stride * pw
 
     # --- latent codec --------------------------------------------------------------------------
 
     @torch.no_grad()
     def encode(self, video: Tensor) -> Tensor:
-        """Pixels [B, T, 3, H, W] in [-1, 1] -> normalised latents [B, 48, (T-1)//4+1, H/16, W/16]."""
-        self._check_frames(video.shape[1])
-        self._check_size(video.shape[3], video.shape[4])
+        """Pixels [B, T, 3, H, W] in [-1, 1] -> normalised latents [B, 48, (T-1)//4+1, H/16, W/16].
+
+        Clips of other sizes are padded to 4k+1 frames and multiples of 32 first (`pad_to_grid`).
+        """
+        video = pad_to_grid(video, self.temporal_stride, self.size_multiple(), "wan22")
         pixels = video.permute(0, 2, 1, 3, 4).to(self.vae.dtype)
         latents = self.vae.encode(pixels).latent_dist.mode()
         return ((latents.float() - self.latents_mean) / self.latents_std).to(video.dtype)

@@ -177,7 +177,8 @@ class VideoDiffusionModule(L.LightningModule):
             return x
 
         latents = flow.euler_sample(velocity, noise, steps=steps, shift=shift, clamp=keep_condition)
-        video = backbone.decode(latents).clamp(-1, 1)[:, :num_frames]
+        height, width = first_frames.shape[-2:]  # a backbone may pad clips to its VAE's grid
+        video = backbone.decode(latents).clamp(-1, 1)[:, :num_frames, :, :height, :width]
         return video.reshape(b, k, *video.shape[1:])
 
     def write_samples(self, batch: dict[str, Any]) -> list[Path]:
