@@ -180,3 +180,25 @@ def test_resuming_a_checkpoint_of_another_backbone_is_a_clear_error(compose_conf
     with pytest.raises(ConfigError, match="is a checkpoint of .*tiny_dit.*start a new run folder"):
         train(other, tmp_path)
     assert (tmp_path / "video/finetune/checkpoints/last.ckpt").is_file()  # nothing was overwritten
+
+
+def test_weights_from_a_gathered_state_dict_store_tied_weights_once_and_reload(tmp_path):
+    from safetensors import safe_open
+
+    from vidar.backbones.wan22 import Wan22Backbone
+    from vidar.stages import load_weights, save_weights, tied_copies
+
+    torch.manual_seed(0)
+    model = Wan22Backbone(preset="tiny")
+    tied = tied_copies(model)
+    assert tied == {"text_encoder.encoder.embed_tokens.weight"}  # UMT5 ties it to text_encoder.shared
+    ident = {"name": "wan22", "params": "tiny"}
+    path = save_weights(model, tmp_path / "w.safetensors", ident, state=model.state_dict())  # as FSDP gathers it
+    with safe_open(str(path), framework="pt") as f:
+        assert tied.isdisjoint(f.keys()) and "text_encoder.shared.weight" in f.keys()
+    torch.manual_seed(1)
+    other = Wan22Backbone(preset="tiny")
+    load_weights(other, path, ident)
+    for (name, a), b in zip(model.state_dict().items(), other.state_dict().values()):
+        assert torch.equal(a, b), name
+    assert other.text_encoder.encoder.embed_tokens.weight is other.text_encoder.shared.weight

@@ -17,7 +17,7 @@ from pathlib import Path
 import lightning as L
 import torch
 from omegaconf import DictConfig, OmegaConf
-from safetensors.torch import load_model, save_model
+from safetensors.torch import load_model, save_file, save_model
 
 from vidar.errors import ConfigError
 
@@ -86,12 +86,45 @@ def check_checkpoint(path: Path, identity: dict[str, str]) -> int:
     return int(checkpoint.get("global_step", 0))
 
 
-def save_weights(module: torch.nn.Module, path: Path, identity: dict[str, str]) -> Path:
-    """Save a module's weights with an identity (what model they belong to), atomically."""
+def save_weights(
+    module: torch.nn.Module, path: Path, identity: dict[str, str], state: dict[str, torch.Tensor] | None = None
+) -> Path:
+    """Save a module's weights with an identity (what model they belong to), atomically.
+
+    `state` is the module's full state dict when the module itself holds only shards of it (FSDP:
+    `trainer.strategy.lightning_module_state_dict()` gathers it); tied weights are stored once either way.
+    """
     tmp = path.with_name(f".{path.name}.tmp")
-    save_model(module, str(tmp), metadata={"vidar": json.dumps(identity, sort_keys=True)})
+    metadata = {"vidar": json.dumps(identity, sort_keys=True)}
+    if state is None:
+        save_model(module, str(tmp), metadata=metadata)
+    else:
+        tied = tied_copies(module)
+        save_file({k: v.detach().cpu().contiguous().clone() for k, v in state.items() if k not in tied}, str(tmp),
+                  metadata=metadata)
     os.replace(tmp, path)
     return path
+
+
+def tied_copies(module: torch.nn.Module) -> set[str]:
+    """Names of parameters that are another, earlier-named parameter (tied weights, e.g. T5's embeddings)."""
+    first: dict[int, str] = {}
+    copies = set()
+    for name, parameter in module.named_parameters(remove_duplicate=False):
+        if id(parameter) in first:
+            copies.add(name)
+        else:
+            first[id(parameter)] = name
+    return copies
+
+
+def full_state_dict(trainer: L.Trainer) -> dict[str, torch.Tensor] | None:
+    """The gathered state dict under a sharding strategy (a collective: every rank calls it), else None."""
+    from lightning.pytorch.strategies import FSDPStrategy
+
+    if isinstance(trainer.strategy, FSDPStrategy):
+        return trainer.strategy.lightning_module_state_dict()
+    return None
 
 
 def load_weights(module: torch.nn.Module, path: Path, identity: dict[str, str]) -> None:
@@ -144,8 +177,9 @@ def run_stage(
         raise KeyboardInterrupt(f"stage {name} was interrupted; rerun the same command to resume from {last}")
     if trainer.limit_val_batches != 0 and not validated_at_end(trainer):  # the stage's final samples and loss
         trainer.validate(module, datamodule=datamodule, verbose=False)
+    state = full_state_dict(trainer)  # FSDP: every rank takes part in gathering the full weights
     if trainer.is_global_zero:  # one writer under DDP; the other ranks wait until the weights exist
-        save_weights(module, weights, identity)
+        save_weights(module, weights, identity, state)
         summary = {"stage": name, "global_step": trainer.global_step, "resumed_from_step": resume_step,
                    "metrics": {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}}
         (folder / "stage.json").write_text(json.dumps(summary, indent=2))
