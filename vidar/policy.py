@@ -135,8 +135,8 @@ class ReplayPolicy:
         precision: str = "32",
     ) -> None:
         from vidar.data.embodiment import get_embodiment
-        from vidar.idm.base import PRECISIONS
         from vidar.data.observation import layout
+        from vidar.idm.base import PRECISIONS
 
         if int(frame_stride) < 1:
             raise ConfigError(f"policy.frame_stride must be a positive integer, got {frame_stride}")

@@ -13,9 +13,9 @@ from torch import Tensor
 
 from vidar.backbones.base import Backbone, TextCondition
 from vidar.training.checks import require_finite_loss
-from vidar.video.cache import EncodingCache
 from vidar.training.schedules import warmup_constant
 from vidar.video import flow
+from vidar.video.cache import EncodingCache
 from vidar.video.io import to_uint8_frames, write_mp4, write_strip
 
 log = logging.getLogger(__name__)
