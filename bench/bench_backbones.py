@@ -177,11 +177,12 @@ def main() -> None:
         return
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     if not args.skip_tiny:
-        print("\n| tiny preset | clip (batch x frames x HxW) | trainable params | step (s) | peak RSS (MB) |")
-        print("|---|---|---|---|---|")
+        print("\n| tiny preset | clip (batch x frames x HxW) | trainable params | step (s) | peak RSS (MB) "
+              "| RSS after building, before training (MB) |")
+        print("|---|---|---|---|---|---|")
         for r in measure_tiny(args.steps):
             print(f"| {r['preset']} | {r['clip']} | {r['trainable_m']:.2f}M | {r['step_s']:.3f} | "
-                  f"{r['peak_rss_mb']:.0f} |")
+                  f"{r['peak_rss_mb']:.0f} | {r['rss_before_mb']:.0f} |")
     if not args.skip_real:
         print(f"\nReal presets at {FRAMES} frames of {HEIGHT}x{WIDTH}, per training sample "
               f"(GPU-hours: {PAPER_STEPS:,} steps x batch {PAPER_BATCH}, H100 bf16 at {args.mfu:.0%} MFU):")
