@@ -75,7 +75,10 @@ class InverseDynamics(nn.Module, ABC):
         self.eval()
         try:
             frames = frames.contiguous(memory_format=torch.channels_last)
-            with torch.autocast(frames.device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+            # no weight-cast cache: each weight is cast once per forward anyway, and with the cache on, bf16
+            # predictions came out NaN after other models had been trained in the same process (torch 2.14, CPU)
+            bf16 = precision == "bf16"
+            with torch.autocast(frames.device.type, dtype=torch.bfloat16, enabled=bf16, cache_enabled=False):
                 actions = self(frames).actions
             return self.normalizer.denormalize(actions.float())
         finally:
