@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from pathlib import Path
 from typing import Any
 
@@ -131,7 +132,8 @@ def encoding_cache(cfg: DictConfig, backbone) -> EncodingCache | None:
         raise ConfigError(f"video.encoding_cache=true needs a backbone with frozen encoders; backbone="
                           f"{cfg.backbone.name} trains its encoder, so its latents change: set video.encoding_cache=false")
     node = builders.plain(cfg.backbone)
-    return EncodingCache(cfg.video.encoding_cache_dir, backbone_key(node), identity=node)
+    folder = cfg.video.get("encoding_cache_dir") or Path(os.environ.get("VIDAR_CACHE", "~/.cache/vidar")) / "encodings"
+    return EncodingCache(folder, backbone_key(node), identity=node)
 
 
 def train_video(cfg: DictConfig, run_dir: Path) -> list[StageResult]:
