@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import string
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import TypeVar
 
@@ -14,6 +14,7 @@ from safetensors.torch import load_file
 from torch import Tensor, nn
 from transformers import PreTrainedTokenizerFast
 
+from vidar.backbones.base import Backbone
 from vidar.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -117,3 +118,60 @@ def pad_to_grid(video: Tensor, temporal_stride: int, size_multiple: tuple[int, i
     flat = nn.functional.pad(flat, (0, target[2] - width, 0, target[1] - height), mode="replicate")
     video = flat.reshape(b, t, c, target[1], target[2])
     return torch.cat([video, video[:, -1:].expand(-1, target[0] - frames, -1, -1, -1)], dim=1)
+
+
+DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+
+
+class DiffusersBackbone(Backbone):
+    """What the diffusers adapters share: a trainable `transformer`, frozen VAE and text encoders, a causal VAE.
+
+    Subclasses name themselves (`name`), their presets (`presets`) and their frozen parts (`frozen_parts`,
+    attribute names), build the parts in `__init__`, then call `freeze()`.
+    """
+
+    name: str = "diffusers"
+    presets: tuple[str, ...] = ()
+    frozen_parts: tuple[str, ...] = ("vae", "text_encoder")
+    condition_latent_frames = 1
+    frozen_encoders = True  # the VAE and text encoders never train: video.encoding_cache may store their outputs
+    temporal_stride: int = 4
+
+    @classmethod
+    def weights_dtype(cls, preset: str, dtype: str) -> torch.dtype:
+        """The torch dtype named by backbone.params.dtype; an unknown preset or dtype is a ConfigError."""
+        if preset not in cls.presets:
+            raise ConfigError(f"backbone.preset must be one of {', '.join(cls.presets)}, got {preset!r}")
+        if dtype not in DTYPES:
+            raise ConfigError(f"backbone.params.dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
+        return DTYPES[dtype]
+
+    def freeze(self, gradient_checkpointing: bool) -> None:
+        """Frozen parts: no gradients, eval mode; optionally recompute the transformer's blocks in backward."""
+        for name in self.frozen_parts:
+            getattr(self, name).requires_grad_(False)
+            getattr(self, name).eval()
+        if gradient_checkpointing:
+            self.transformer.enable_gradient_checkpointing()
+
+    def train(self, mode: bool = True) -> DiffusersBackbone:
+        """Set training mode on the transformer; the frozen parts stay in eval mode."""
+        super().train(mode)
+        for name in self.frozen_parts:
+            getattr(self, name).eval()
+        return self
+
+    def trainable_parameters(self) -> Iterator[nn.Parameter]:
+        """Only the transformer's parameters; the VAE and the text encoders are frozen."""
+        return (p for p in self.transformer.parameters() if p.requires_grad)
+
+    def latent_frames(self, num_frames: int) -> int:
+        """(T - 1) // 4 + 1 for T padded to 4k+1: a causal video VAE keeps the first frame, compresses the rest."""
+        return (grid_frames(num_frames, self.temporal_stride) - 1) // self.temporal_stride + 1
+
+    def export_transformer(self, folder: str | Path) -> Path:
+        """Save the (fine-tuned) transformer in diffusers format (safetensors); load it with from_pretrained."""
+        folder = Path(folder)
+        self.transformer.save_pretrained(folder, safe_serialization=True)
+        log.info("exported the %s transformer to %s", self.name, folder)
+        return folder

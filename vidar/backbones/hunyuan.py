@@ -32,14 +32,13 @@ only the transformer trains.
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import torch
 from diffusers import AutoencoderKLHunyuanVideo, HunyuanVideoTransformer3DModel
 from diffusers.pipelines.hunyuan_video.pipeline_hunyuan_video import DEFAULT_PROMPT_TEMPLATE
-from torch import Tensor, nn
+from torch import Tensor
 from transformers import (
     AutoTokenizer,
     CLIPTextConfig,
@@ -52,10 +51,10 @@ from transformers import (
     PreTrainedTokenizerFast,
 )
 
-from vidar.backbones.base import Backbone, TextCondition
+from vidar.backbones.base import TextCondition
 from vidar.backbones.diffusers_common import (
     PROMPT_CORPUS,
-    grid_frames,
+    DiffusersBackbone,
     load_diffusers_model,
     pad_to_grid,
     tiny_tokenizer,
@@ -67,7 +66,6 @@ log = logging.getLogger(__name__)
 
 PRESETS = ("i2v_13b", "tiny")
 SUBFOLDERS = ("transformer", "vae", "text_encoder", "text_encoder_2", "tokenizer", "tokenizer_2")
-DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 PROMPT_TEMPLATE = DEFAULT_PROMPT_TEMPLATE["template"]  # diffusers' text-only HunyuanVideo template
 HIDDEN_LAYERS_TO_SKIP = 2  # diffusers' num_hidden_layers_to_skip: hidden_states[-3]
 CLIP_TOKENS = 77  # diffusers' CLIP max_sequence_length
@@ -165,11 +163,10 @@ def pretrained_components(folder: str | Path | None, dtype: torch.dtype) -> Part
     return transformer, vae, text_encoder, text_encoder_2, tokenizer, tokenizer_2
 
 
-class HunyuanBackbone(Backbone):
+class HunyuanBackbone(DiffusersBackbone):
     """HunyuanVideo-I2V in vidar's convention: 16-channel scaled VAE latents, first latent frame token-replaced."""
 
-    condition_latent_frames = 1
-    frozen_encoders = True  # the VAE and text encoders never train: video.encoding_cache may store their outputs
+    name, presets, frozen_parts = "hunyuan", PRESETS, ("vae", "text_encoder", "text_encoder_2")
 
     def __init__(
         self,
@@ -181,11 +178,8 @@ class HunyuanBackbone(Backbone):
         embedded_guidance: float = EMBEDDED_GUIDANCE,
     ):
         super().__init__()
-        if preset not in PRESETS:
-            raise ConfigError(f"backbone.preset must be one of {', '.join(PRESETS)}, got {preset!r}")
-        if dtype not in DTYPES:
-            raise ConfigError(f"backbone.params.dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
-        parts = tiny_components() if preset == "tiny" else pretrained_components(pretrained, DTYPES[dtype])
+        weights_dtype = self.weights_dtype(preset, dtype)
+        parts = tiny_components() if preset == "tiny" else pretrained_components(pretrained, weights_dtype)
         self.transformer, self.vae, self.text_encoder, self.text_encoder_2, self.tokenizer, self.tokenizer_2 = parts
         self._check_parts(pretrained)
         self.preset = preset
@@ -200,11 +194,7 @@ class HunyuanBackbone(Backbone):
         if preset == "i2v_13b" and self.crop_start != DEFAULT_PROMPT_TEMPLATE["crop_start"]:
             log.warning("the tokenizer puts the prompt at token %d, diffusers' template says %d", self.crop_start,
                         DEFAULT_PROMPT_TEMPLATE["crop_start"])
-        for frozen in (self.vae, self.text_encoder, self.text_encoder_2):
-            frozen.requires_grad_(False)
-            frozen.eval()
-        if gradient_checkpointing:
-            self.transformer.enable_gradient_checkpointing()
+        self.freeze(gradient_checkpointing)
         log.info("hunyuan preset=%s: %.1fM trainable transformer parameters, %d-channel latents", preset,
                  sum(p.numel() for p in self.transformer.parameters()) / 1e6, self.vae.config.latent_channels)
 
@@ -226,22 +216,7 @@ class HunyuanBackbone(Backbone):
                 raise ConfigError(f"the {what} {value} does not match the transformer's {key} {expected}; "
                                   f"{layout_help(pretrained)}")
 
-    def train(self, mode: bool = True) -> HunyuanBackbone:
-        """Set training mode on the transformer; the frozen VAE and text encoders stay in eval mode."""
-        super().train(mode)
-        for frozen in (self.vae, self.text_encoder, self.text_encoder_2):
-            frozen.eval()
-        return self
-
-    def trainable_parameters(self) -> Iterator[nn.Parameter]:
-        """Only the transformer's parameters; the VAE and the text encoders are frozen."""
-        return (p for p in self.transformer.parameters() if p.requires_grad)
-
     # --- shapes --------------------------------------------------------------------------------
-
-    def latent_frames(self, num_frames: int) -> int:
-        """(T - 1) // 4 + 1 for T padded to 4k+1: the causal VAE keeps the first frame and compresses the rest 4x."""
-        return (grid_frames(num_frames, self.temporal_stride) - 1) // self.temporal_stride + 1
 
     def size_multiple(self) -> tuple[int, int]:
         """Height and width multiples the VAE and the transformer's patches need (16 x 16)."""
@@ -256,7 +231,7 @@ class HunyuanBackbone(Backbone):
 
         Clips of other sizes are padded to 4k+1 frames and multiples of 16 first (`pad_to_grid`).
         """
-        video = pad_to_grid(video, self.temporal_stride, self.size_multiple(), "hunyuan")
+        video = pad_to_grid(video, self.temporal_stride, self.size_multiple(), self.name)
         pixels = video.permute(0, 2, 1, 3, 4).to(self.vae.dtype)
         latents = self.vae.encode(pixels).latent_dist.mode()
         return (latents.float() * self.scaling_factor).to(video.dtype)
@@ -317,12 +292,3 @@ class HunyuanBackbone(Backbone):
     def velocity(self, x_t: Tensor, t: Tensor, text: TextCondition) -> Tensor:
         """v = x_1 - x_0 from HunyuanVideo's noise - data prediction; t is [B, T'], 1 on the clean first frame."""
         return flow.from_diffusers_velocity(self.transformer_output(x_t, t, text)).to(x_t.dtype)
-
-    # --- export --------------------------------------------------------------------------------
-
-    def export_transformer(self, folder: str | Path) -> Path:
-        """Save the (fine-tuned) transformer in diffusers format (safetensors); load it with from_pretrained."""
-        folder = Path(folder)
-        self.transformer.save_pretrained(folder, safe_serialization=True)
-        log.info("exported the hunyuan transformer to %s", folder)
-        return folder

@@ -20,19 +20,18 @@ only the transformer trains.
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import torch
 from diffusers import AutoencoderKLWan, WanTransformer3DModel
-from torch import Tensor, nn
+from torch import Tensor
 from transformers import AutoTokenizer, PreTrainedTokenizerBase, PreTrainedTokenizerFast, UMT5Config, UMT5EncoderModel
 
-from vidar.backbones.base import Backbone, TextCondition
+from vidar.backbones.base import TextCondition
 from vidar.backbones.diffusers_common import (
     PROMPT_CORPUS,
-    grid_frames,
+    DiffusersBackbone,
     load_diffusers_model,
     pad_to_grid,
     tiny_tokenizer,
@@ -45,7 +44,6 @@ log = logging.getLogger(__name__)
 PRESETS = ("ti2v_5b", "tiny")
 SUBFOLDERS = ("transformer", "vae", "text_encoder", "tokenizer")
 LATENT_CHANNELS = 48
-DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
 #: Wan2.2 TI2V-5B's VAE layout (Wan-AI/Wan2.2-TI2V-5B-Diffusers vae/config.json), minus its statistics
 TI2V_5B_VAE = {
@@ -116,11 +114,10 @@ def pretrained_components(
     return transformer, vae, text_encoder, tokenizer
 
 
-class Wan22Backbone(Backbone):
+class Wan22Backbone(DiffusersBackbone):
     """Wan2.2 TI2V in vidar's convention: 48-channel VAE latents, first latent frame clean at timestep 0."""
 
-    condition_latent_frames = 1
-    frozen_encoders = True  # the VAE and text encoders never train: video.encoding_cache may store their outputs
+    name, presets, frozen_parts = "wan22", PRESETS, ("vae", "text_encoder")
 
     def __init__(
         self,
@@ -131,14 +128,8 @@ class Wan22Backbone(Backbone):
         dtype: str = "float32",
     ):
         super().__init__()
-        if preset not in PRESETS:
-            raise ConfigError(f"backbone.preset must be one of {', '.join(PRESETS)}, got {preset!r}")
-        if dtype not in DTYPES:
-            raise ConfigError(f"backbone.params.dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
-        if preset == "tiny":
-            parts = tiny_components()
-        else:
-            parts = pretrained_components(pretrained, DTYPES[dtype])
+        weights_dtype = self.weights_dtype(preset, dtype)
+        parts = tiny_components() if preset == "tiny" else pretrained_components(pretrained, weights_dtype)
         self.transformer, self.vae, self.text_encoder, self.tokenizer = parts
         if self.vae.config.z_dim != LATENT_CHANNELS:
             raise ConfigError(
@@ -154,35 +145,16 @@ class Wan22Backbone(Backbone):
         self.max_text_tokens = int(max_text_tokens or MAX_TEXT_TOKENS[preset])
         self.temporal_stride = int(self.vae.config.scale_factor_temporal)
         self.spatial_stride = int(self.vae.config.scale_factor_spatial)
-        for frozen in (self.vae, self.text_encoder):
-            frozen.requires_grad_(False)
-            frozen.eval()
+        self.freeze(gradient_checkpointing)
         channels = self.vae.config.z_dim
         self.register_buffer("latents_mean", torch.tensor(self.vae.config.latents_mean).view(1, channels, 1, 1, 1),
                              persistent=False)
         self.register_buffer("latents_std", torch.tensor(self.vae.config.latents_std).view(1, channels, 1, 1, 1),
                              persistent=False)
-        if gradient_checkpointing:
-            self.transformer.enable_gradient_checkpointing()
         log.info("wan22 preset=%s: %.1fM trainable transformer parameters, %d-channel latents", preset,
                  sum(p.numel() for p in self.transformer.parameters()) / 1e6, channels)
 
-    def train(self, mode: bool = True) -> Wan22Backbone:
-        """Set training mode on the transformer; the frozen VAE and text encoder stay in eval mode."""
-        super().train(mode)
-        self.vae.eval()
-        self.text_encoder.eval()
-        return self
-
-    def trainable_parameters(self) -> Iterator[nn.Parameter]:
-        """Only the transformer's parameters; the VAE and the text encoder are frozen."""
-        return (p for p in self.transformer.parameters() if p.requires_grad)
-
     # --- shapes --------------------------------------------------------------------------------
-
-    def latent_frames(self, num_frames: int) -> int:
-        """(T - 1) // 4 + 1 for T padded to 4k+1: the Wan VAE keeps the first frame and compresses the rest 4x."""
-        return (grid_frames(num_frames, self.temporal_stride) - 1) // self.temporal_stride + 1
 
     def size_multiple(self) -> tuple[int, int]:
         """Height and width multiples the VAE and the transformer's patches need (32 x 32 for TI2V-5B)."""
@@ -197,7 +169,7 @@ class Wan22Backbone(Backbone):
 
         Clips of other sizes are padded to 4k+1 frames and multiples of 32 first (`pad_to_grid`).
         """
-        video = pad_to_grid(video, self.temporal_stride, self.size_multiple(), "wan22")
+        video = pad_to_grid(video, self.temporal_stride, self.size_multiple(), self.name)
         pixels = video.permute(0, 2, 1, 3, 4).to(self.vae.dtype)
         latents = self.vae.encode(pixels).latent_dist.mode()
         return ((latents.float() - self.latents_mean) / self.latents_std).to(video.dtype)
@@ -245,12 +217,3 @@ class Wan22Backbone(Backbone):
     def velocity(self, x_t: Tensor, t: Tensor, text: TextCondition) -> Tensor:
         """v = x_1 - x_0 from Wan's noise - data prediction; t is [B, T'], 1 on the clean first frame."""
         return flow.from_diffusers_velocity(self.transformer_output(x_t, t, text)).to(x_t.dtype)
-
-    # --- export --------------------------------------------------------------------------------
-
-    def export_transformer(self, folder: str | Path) -> Path:
-        """Save the (fine-tuned) transformer in diffusers format (safetensors); load it with from_pretrained."""
-        folder = Path(folder)
-        self.transformer.save_pretrained(folder, safe_serialization=True)
-        log.info("exported the wan22 transformer to %s", folder)
-        return folder
