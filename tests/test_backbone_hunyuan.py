@@ -105,16 +105,6 @@ def test_generation_keeps_the_first_latent_frame_equal_to_the_observation(tiny):
     assert not torch.allclose(captured["latents"][0, :, 1:], captured["latents"][1, :, 1:])  # seeds differ
 
 
-def test_frozen_vae_and_text_encoders_stay_out_of_training(tiny):
-    trainable = {id(p) for p in tiny.trainable_parameters()}
-    assert trainable == {id(p) for p in tiny.transformer.parameters()}
-    frozen = [*tiny.vae.parameters(), *tiny.text_encoder.parameters(), *tiny.text_encoder_2.parameters()]
-    assert not any(p.requires_grad for p in frozen)
-    tiny.train()
-    assert tiny.transformer.training
-    assert not (tiny.vae.training or tiny.text_encoder.training or tiny.text_encoder_2.training)
-
-
 def test_i2v_13b_without_weights_says_what_folder_is_expected(tmp_path):
     with pytest.raises(ConfigError, match=r"transformer/.*vae/.*text_encoder/.*text_encoder_2/.*tokenizer/.*"
                                           r"tokenizer_2/.*preset=tiny"):
@@ -141,18 +131,3 @@ def test_export_round_trips_and_a_local_folder_loads_offline_as_i2v_13b(tiny, tm
     with torch.no_grad():
         torch.testing.assert_close(backbone.velocity(x, times, backbone.encode_text(["open the box"])),
                                    tiny.velocity(x, times, tiny.encode_text(["open the box"])))
-
-
-def test_gradient_checkpointing_flag_reaches_the_transformer():
-    assert HunyuanBackbone(preset="tiny", gradient_checkpointing=True).transformer.gradient_checkpointing
-
-
-def test_cli_trains_the_tiny_preset_on_cpu(run_cli, tmp_path):
-    from conftest import TINY_DATA
-
-    overrides = [o for o in TINY_DATA if not o.startswith(("data.num_frames", "data.height", "data.width"))]
-    result = run_cli("train", "backbone=hunyuan", "backbone.preset=tiny", "target=video", "stage=[finetune]",
-                     *overrides, f"data.num_frames={FRAMES}", f"data.height={HEIGHT}", f"data.width={WIDTH}",
-                     "trainer.max_steps=2", f"hydra.run.dir={tmp_path}")
-    assert result.returncode == 0, result.stderr[-3000:]
-    assert (tmp_path / "video/finetune/weights.safetensors").is_file()

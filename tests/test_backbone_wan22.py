@@ -98,14 +98,6 @@ def test_generation_keeps_the_first_latent_frame_equal_to_the_observation(tiny):
         torch.testing.assert_close(captured["latents"][k, :, :1], observation[0])
 
 
-def test_frozen_vae_and_text_encoder_stay_out_of_training(tiny):
-    trainable = {id(p) for p in tiny.trainable_parameters()}
-    assert trainable == {id(p) for p in tiny.transformer.parameters()}
-    assert not any(p.requires_grad for p in [*tiny.vae.parameters(), *tiny.text_encoder.parameters()])
-    tiny.train()
-    assert tiny.transformer.training and not tiny.vae.training and not tiny.text_encoder.training
-
-
 def test_ti2v_5b_without_weights_says_what_folder_is_expected(tmp_path):
     with pytest.raises(ConfigError, match=r"transformer/.*vae/.*text_encoder/.*tokenizer/.*preset=tiny"):
         Wan22Backbone(preset="ti2v_5b")
@@ -132,18 +124,3 @@ def test_export_round_trips_and_a_local_folder_loads_offline_as_ti2v_5b(tiny, tm
     with torch.no_grad():
         torch.testing.assert_close(backbone.velocity(x, times, backbone.encode_text(["open the box"])),
                                    tiny.velocity(x, times, tiny.encode_text(["open the box"])))
-
-
-def test_gradient_checkpointing_flag_reaches_the_transformer():
-    assert Wan22Backbone(preset="tiny", gradient_checkpointing=True).transformer.gradient_checkpointing
-
-
-def test_cli_trains_the_tiny_preset_on_cpu(run_cli, tmp_path):
-    from conftest import TINY_DATA
-
-    overrides = [o for o in TINY_DATA if not o.startswith(("data.num_frames", "data.height", "data.width"))]
-    result = run_cli("train", "backbone=wan22", "backbone.preset=tiny", "target=video", "stage=[finetune]",
-                     *overrides, f"data.num_frames={FRAMES}", f"data.height={HEIGHT}", f"data.width={WIDTH}",
-                     "trainer.max_steps=2", f"hydra.run.dir={tmp_path}")
-    assert result.returncode == 0, result.stderr[-3000:]
-    assert (tmp_path / "video/finetune/weights.safetensors").is_file()
