@@ -12,7 +12,6 @@ from safetensors.torch import load_file
 
 from vidar.commands.train import train
 from vidar.errors import ConfigError, DataError, TrainingError
-from vidar.stages import checkpoint_step
 
 
 def test_stages_run_in_order_and_each_starts_from_the_previous_weights(compose_config, tmp_path):
@@ -122,6 +121,11 @@ def test_two_value_multirun_produces_two_runs(run_cli, tmp_path):
               (p / "config.yaml").read_text() for p in runs]
     assert "timestep_shift: 1.0" in shifts[0] and "timestep_shift: 3.0" in shifts[1]
     assert not (tmp_path / "idm_summary.md").exists()  # the IDM summary callback only acts on IDM runs
+
+
+def checkpoint_step(path) -> int:
+    """The global step stored in a Lightning checkpoint."""
+    return int(torch.load(path, map_location="cpu", weights_only=True).get("global_step", 0))
 
 
 def test_killed_training_resumes_from_its_checkpoint_at_the_same_step(cache_dir, tmp_path):

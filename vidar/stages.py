@@ -51,11 +51,6 @@ class StageResult:
 IDENTITY_KEY = "vidar_identity"
 
 
-def checkpoint_step(path: Path) -> int:
-    """The global step stored in a Lightning checkpoint."""
-    return int(torch.load(path, map_location="cpu", weights_only=True, mmap=True).get("global_step", 0))
-
-
 class StampIdentity(L.Callback):
     """Writes what model a Lightning checkpoint belongs to (`identity`) into it, for `check_checkpoint`."""
 

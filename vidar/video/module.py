@@ -88,11 +88,18 @@ class VideoDiffusionModule(L.LightningModule):
         return self.encoding_cache.text(self.backbone, list(prompts))
 
     def flow_loss(self, video: Tensor, prompts: Sequence[str], t: Tensor | None = None,
-                  noise: Tensor | None = None, clip_keys: Sequence[str] | None = None) -> Tensor:
-        """Rectified-flow loss of one batch; conditioning frames are neither noised nor in the loss."""
+                  noise: Tensor | None = None, clip_keys: Sequence[str] | None = None,
+                  generator: torch.Generator | None = None) -> Tensor:
+        """Rectified-flow loss of one batch; conditioning frames are neither noised nor in the loss.
+
+        Without `noise`, it is drawn from `generator` (a CPU generator, for a repeatable loss) or the global RNG.
+        """
         latents = self.encode_video(video, clip_keys)
         text = self.encode_text(prompts)
-        noise = torch.randn_like(latents) if noise is None else noise
+        if noise is None and generator is not None:
+            noise = torch.randn(latents.shape, generator=generator).to(latents)
+        elif noise is None:
+            noise = torch.randn_like(latents)
         if t is None:
             hp = self.hparams
             t = flow.sample_timesteps(latents.shape[0], hp.timestep_sampler, hp.timestep_shift,
@@ -113,9 +120,7 @@ class VideoDiffusionModule(L.LightningModule):
         generator = torch.Generator().manual_seed(batch_idx)
         b = video.shape[0]
         t = ((torch.arange(b) + 0.5) / b).to(video.device)  # fixed times: a comparable number each epoch
-        keys = batch.get("clip_key")
-        noise = torch.randn(self.encode_video(video, keys).shape, generator=generator).to(video)
-        loss = self.flow_loss(video, batch["prompt"], t=t, noise=noise, clip_keys=keys)
+        loss = self.flow_loss(video, batch["prompt"], t=t, clip_keys=batch.get("clip_key"), generator=generator)
         self.log("val/loss", loss, prog_bar=True, batch_size=b)
         if batch_idx == 0 and self.trainer.is_global_zero and self.hparams.val_samples > 0:
             self.write_samples(batch)
