@@ -49,16 +49,39 @@ def test_output_contract_and_predict_restores_mode() -> None:
 
 
 def test_bf16_predict_stays_close_to_float32_and_returns_float32() -> None:
-    torch.manual_seed(0)
-    model = ResNetIDM(depth=18, action_dim=14)
-    frames, actions = _batch(n=4)
-    model.normalizer.fit(actions)
-    full, half = model.predict(frames), model.predict(frames, precision="bf16")
-    assert half.dtype == torch.float32 and not torch.equal(full, half)  # really computed in bf16
-    scale = model.normalizer.std
-    assert ((half - full).abs() / scale).max() < 0.05  # a few bf16 ulps of the z-scores
+    frames, actions = _batch(n=4)  # 48x32 frames: ResNet's last stage gives a 2x1 map
+    for seed in range(4):
+        torch.manual_seed(seed)
+        model = ResNetIDM(depth=18, action_dim=14)
+        model.normalizer.fit(actions)
+        full, half = model.predict(frames), model.predict(frames, precision="bf16")
+        assert half.dtype == torch.float32 and not torch.equal(full, half)  # really computed in bf16
+        assert ((half - full).abs() / model.normalizer.std).max() < 0.05  # a few bf16 ulps of the z-scores
     with pytest.raises(ConfigError, match="precision"):
         model.predict(frames, precision="fp8")
+
+
+class _ThinStridedConvIDM(InverseDynamics):
+    """The layer shape that oneDNN's bf16 convolution gets wrong: stride 2 onto a 1-pixel-wide output."""
+
+    def __init__(self, action_dim: int = 14) -> None:
+        super().__init__(action_dim)
+        self.lift = torch.nn.Conv2d(3, 256, 1)
+        self.down = torch.nn.Conv2d(256, 512, 3, stride=2, padding=1)
+        self.head = torch.nn.Linear(512, action_dim)
+
+    def forward(self, frames: torch.Tensor) -> IDMOutput:
+        return IDMOutput(self.head(self.down(self.lift(frames)).mean((2, 3))))
+
+
+def test_bf16_predict_survives_the_onednn_thin_strided_convolution_bug() -> None:
+    frames = torch.rand(4, 3, 3, 2) * 2 - 1  # -> a 2x1 output of the strided layer
+    for seed in range(20):  # unguarded, most of these calls come out wrong
+        torch.manual_seed(seed)
+        model = _ThinStridedConvIDM()
+        model.normalizer.fit(torch.randn(16, 14))
+        full, half = model.predict(frames), model.predict(frames, precision="bf16")
+        assert torch.isfinite(half).all() and ((half - full).abs() / model.normalizer.std).max() < 0.05, seed
 
 
 def test_predict_refuses_an_unfitted_normalizer() -> None:

@@ -73,15 +73,17 @@ class InverseDynamics(nn.Module, ABC):
             raise ConfigError(f"IDM inference precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
         was_training = self.training
         self.eval()
+        bf16 = precision == "bf16"
+        convs = [m for m in self.modules() if isinstance(m, nn.Conv2d)] if bf16 and frames.device.type == "cpu" else []
+        hooks = [conv.register_forward_hook(_thin_strided_conv_in_float32) for conv in convs]
         try:
             frames = frames.contiguous(memory_format=torch.channels_last)
-            # no weight-cast cache: each weight is cast once per forward anyway, and with the cache on, bf16
-            # predictions came out NaN after other models had been trained in the same process (torch 2.14, CPU)
-            bf16 = precision == "bf16"
-            with torch.autocast(frames.device.type, dtype=torch.bfloat16, enabled=bf16, cache_enabled=False):
+            with torch.autocast(frames.device.type, dtype=torch.bfloat16, enabled=bf16):
                 actions = self(frames).actions
             return self.normalizer.denormalize(actions.float())
         finally:
+            for hook in hooks:
+                hook.remove()
             self.train(was_training)
 
     @staticmethod
@@ -92,3 +94,18 @@ class InverseDynamics(nn.Module, ABC):
                 f"an IDM takes float frames [B,3,H,W] in [-1,1], got {frames.dtype} {tuple(frames.shape)}; "
                 "convert uint8 HWC images with `x.permute(0,3,1,2).float() / 127.5 - 1`"
             )
+
+
+def _thin_strided_conv_in_float32(conv: nn.Conv2d, args: tuple[Tensor, ...], output: Tensor) -> Tensor | None:
+    """Forward hook: redo a bf16 CPU convolution in float32 where oneDNN computes it wrong.
+
+    With torch 2.14 on CPU, oneDNN's bfloat16 convolution with a stride above 1 returns garbage
+    (values near 1e37 or NaN, varying from call to call) when an output side is 1 pixel, e.g.
+    ResNet's last stage on frames 32 pixels wide. Only such tiny layers are recomputed, so the cost
+    is negligible; at the sim's 180x160 no layer qualifies. bench/check_bf16_conv.py lists the failing sizes.
+    """
+    if output.dtype != torch.bfloat16 or conv.stride == (1, 1) or min(output.shape[-2:]) > 1:
+        return None
+    bias = None if conv.bias is None else conv.bias.float()
+    with torch.autocast("cpu", enabled=False):
+        return conv._conv_forward(args[0].float(), conv.weight.float(), bias).to(torch.bfloat16)
