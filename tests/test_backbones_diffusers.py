@@ -5,8 +5,10 @@ from __future__ import annotations
 import pytest
 import torch
 
+from vidar.backbones.diffusers_common import load_local_parts
 from vidar.backbones.hunyuan import HunyuanBackbone
 from vidar.backbones.wan22 import Wan22Backbone
+from vidar.errors import ConfigError
 
 #: each adapter, its frozen parts, and a clip on its grid (4k+1 frames, sides divisible by 32 / 16)
 ADAPTERS = {
@@ -39,3 +41,19 @@ def test_cli_trains_the_tiny_preset_on_cpu(name, run_cli, tmp_path):
                      "trainer.max_steps=2", f"hydra.run.dir={tmp_path}")
     assert result.returncode == 0, result.stderr[-3000:]
     assert (tmp_path / "video/finetune/weights.safetensors").is_file()
+
+
+def test_local_parts_load_in_order_and_a_failing_part_is_named(tmp_path):
+    for name in ("model", "tokenizer"):
+        (tmp_path / name).mkdir()
+    layout = lambda folder: f"see the layout for {folder}"  # noqa: E731
+    loaders = {"model": lambda path: path.name, "tokenizer": lambda path: path.name.upper()}
+    assert load_local_parts(tmp_path, loaders, "backbone=x", layout) == ("model", "TOKENIZER")
+
+    def broken(path):
+        raise OSError("no vocabulary file")
+
+    with pytest.raises(ConfigError, match=r"cannot load .*tokenizer: no vocabulary file; see the layout for"):
+        load_local_parts(tmp_path, {**loaders, "tokenizer": broken}, "backbone=x", layout)
+    with pytest.raises(ConfigError, match=r"backbone=x needs weights: see the layout for PATH"):
+        load_local_parts(None, loaders, "backbone=x", layout)

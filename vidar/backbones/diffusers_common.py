@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import logging
 import string
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import torch
 from diffusers.utils import is_accelerate_available
@@ -27,6 +27,30 @@ PROMPT_CORPUS = (
     "left arm camera, and a movable right arm camera. The aloha robot is currently performing the following "
     "task: pick up the cube, place it in the box, transfer the block, insert the peg, open close push pull",
 )
+
+
+def load_local_parts(
+    folder: str | Path | None, loaders: dict[str, Callable[[Path], Any]], needs: str, layout_help: Callable[[Any], str]
+) -> tuple[Any, ...]:
+    """Each part of a local diffusers-format folder, `loaders[name](folder / name)` in order, offline.
+
+    No folder, a missing one, a missing part or one that fails to load is a ConfigError saying which,
+    followed by `layout_help(folder)`; `needs` names what asked for the weights ("backbone=... preset=...").
+    """
+    if folder is None:
+        raise ConfigError(f"{needs} needs weights: {layout_help('PATH')}")
+    root = Path(folder).expanduser()
+    missing = [name + "/" for name in loaders if not (root / name).is_dir()]
+    if not root.is_dir() or missing:
+        what = "does not exist" if not root.is_dir() else f"lacks {', '.join(missing)}"
+        raise ConfigError(f"weights folder {root} {what}; {layout_help(root)}")
+    parts = []
+    for name, load in loaders.items():
+        try:
+            parts.append(load(root / name))
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"cannot load {root / name}: {exc}; {layout_help(root)}") from exc
+    return tuple(parts)
 
 
 def load_diffusers_model(cls: type[Model], folder: Path, dtype: torch.dtype) -> Model:

@@ -56,6 +56,7 @@ from vidar.backbones.diffusers_common import (
     PROMPT_CORPUS,
     DiffusersBackbone,
     load_diffusers_model,
+    load_local_parts,
     pad_to_grid,
     tiny_tokenizer,
 )
@@ -65,7 +66,6 @@ from vidar.video import flow
 log = logging.getLogger(__name__)
 
 PRESETS = ("i2v_13b", "tiny")
-SUBFOLDERS = ("transformer", "vae", "text_encoder", "text_encoder_2", "tokenizer", "tokenizer_2")
 PROMPT_TEMPLATE = DEFAULT_PROMPT_TEMPLATE["template"]  # diffusers' text-only HunyuanVideo template
 HIDDEN_LAYERS_TO_SKIP = 2  # diffusers' num_hidden_layers_to_skip: hidden_states[-3]
 CLIP_TOKENS = 77  # diffusers' CLIP max_sequence_length
@@ -137,30 +137,18 @@ def layout_help(folder: Any) -> str:
 
 def pretrained_components(folder: str | Path | None, dtype: torch.dtype) -> Parts:
     """Load the six parts of a local diffusers-format folder, offline; a missing part is a ConfigError."""
-    if folder is None:
-        raise ConfigError(f"backbone=hunyuan preset=i2v_13b needs weights: {layout_help('PATH')}")
-    root = Path(folder).expanduser()
-    missing = [name + "/" for name in SUBFOLDERS if not (root / name).is_dir()]
-    if not root.is_dir() or missing:
-        what = "does not exist" if not root.is_dir() else f"lacks {', '.join(missing)}"
-        raise ConfigError(f"weights folder {root} {what}; {layout_help(root)}")
-    part = "transformer"
-    try:
-        transformer = load_diffusers_model(HunyuanVideoTransformer3DModel, root / "transformer", dtype)
-        part = "vae"  # kept in float32, like wan22's VAE
-        vae = AutoencoderKLHunyuanVideo.from_pretrained(root, subfolder="vae", torch_dtype=torch.float32,
-                                                        local_files_only=True)
-        part = "text_encoder"
-        text_encoder = LlavaForConditionalGeneration.from_pretrained(root / part, dtype=dtype, local_files_only=True)
-        part = "text_encoder_2"
-        text_encoder_2 = CLIPTextModel.from_pretrained(root / part, dtype=dtype, local_files_only=True)
-        part = "tokenizer"
-        tokenizer = AutoTokenizer.from_pretrained(root / part, local_files_only=True)
-        part = "tokenizer_2"
-        tokenizer_2 = AutoTokenizer.from_pretrained(root / part, local_files_only=True)
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"cannot load {root / part}: {exc}; {layout_help(root)}") from exc
-    return transformer, vae, text_encoder, text_encoder_2, tokenizer, tokenizer_2
+    loaders = {
+        "transformer": lambda path: load_diffusers_model(HunyuanVideoTransformer3DModel, path, dtype),
+        # kept in float32, like wan22's VAE
+        "vae": lambda path: AutoencoderKLHunyuanVideo.from_pretrained(path, torch_dtype=torch.float32,
+                                                                      local_files_only=True),
+        "text_encoder": lambda path: LlavaForConditionalGeneration.from_pretrained(path, dtype=dtype,
+                                                                                   local_files_only=True),
+        "text_encoder_2": lambda path: CLIPTextModel.from_pretrained(path, dtype=dtype, local_files_only=True),
+        "tokenizer": lambda path: AutoTokenizer.from_pretrained(path, local_files_only=True),
+        "tokenizer_2": lambda path: AutoTokenizer.from_pretrained(path, local_files_only=True),
+    }
+    return load_local_parts(folder, loaders, "backbone=hunyuan preset=i2v_13b", layout_help)
 
 
 class HunyuanBackbone(DiffusersBackbone):

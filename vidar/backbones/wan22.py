@@ -33,6 +33,7 @@ from vidar.backbones.diffusers_common import (
     PROMPT_CORPUS,
     DiffusersBackbone,
     load_diffusers_model,
+    load_local_parts,
     pad_to_grid,
     tiny_tokenizer,
 )
@@ -42,7 +43,6 @@ from vidar.video import flow
 log = logging.getLogger(__name__)
 
 PRESETS = ("ti2v_5b", "tiny")
-SUBFOLDERS = ("transformer", "vae", "text_encoder", "tokenizer")
 LATENT_CHANNELS = 48
 
 #: Wan2.2 TI2V-5B's VAE layout (Wan-AI/Wan2.2-TI2V-5B-Diffusers vae/config.json), minus its statistics
@@ -93,25 +93,14 @@ def pretrained_components(
     folder: str | Path | None, dtype: torch.dtype
 ) -> tuple[WanTransformer3DModel, AutoencoderKLWan, UMT5EncoderModel, PreTrainedTokenizerBase]:
     """Load the four parts of a local diffusers-format folder, offline; a missing part is a ConfigError."""
-    if folder is None:
-        raise ConfigError(f"backbone=wan22 preset=ti2v_5b needs weights: {layout_help('PATH')}")
-    root = Path(folder).expanduser()
-    missing = [name + "/" for name in SUBFOLDERS if not (root / name).is_dir()]
-    if not root.is_dir() or missing:
-        what = "does not exist" if not root.is_dir() else f"lacks {', '.join(missing)}"
-        raise ConfigError(f"weights folder {root} {what}; {layout_help(root)}")
-    part = "transformer"
-    try:
-        transformer = load_diffusers_model(WanTransformer3DModel, root / "transformer", dtype)
-        part = "vae"  # diffusers' pipelines keep the Wan VAE in float32
-        vae = AutoencoderKLWan.from_pretrained(root, subfolder="vae", torch_dtype=torch.float32, local_files_only=True)
-        part = "text_encoder"
-        text_encoder = UMT5EncoderModel.from_pretrained(root / "text_encoder", dtype=dtype, local_files_only=True)
-        part = "tokenizer"
-        tokenizer = AutoTokenizer.from_pretrained(root / "tokenizer", local_files_only=True)
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"cannot load {root / part}: {exc}; {layout_help(root)}") from exc
-    return transformer, vae, text_encoder, tokenizer
+    loaders = {
+        "transformer": lambda path: load_diffusers_model(WanTransformer3DModel, path, dtype),
+        # diffusers' pipelines keep the Wan VAE in float32
+        "vae": lambda path: AutoencoderKLWan.from_pretrained(path, torch_dtype=torch.float32, local_files_only=True),
+        "text_encoder": lambda path: UMT5EncoderModel.from_pretrained(path, dtype=dtype, local_files_only=True),
+        "tokenizer": lambda path: AutoTokenizer.from_pretrained(path, local_files_only=True),
+    }
+    return load_local_parts(folder, loaders, "backbone=wan22 preset=ti2v_5b", layout_help)
 
 
 class Wan22Backbone(DiffusersBackbone):
