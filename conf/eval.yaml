@@ -1,6 +1,7 @@
 # python -m vidar eval: roll a policy out in the MuJoCo ALOHA simulator on fixed seeds.
 defaults:
   - policy: scripted
+  - reranker: heuristic    # what policy=vidar ranks its K candidates with (heuristic | action | none | clip | vlm)
   - _self_
 
 task: transfer_cube        # transfer_cube | insertion
@@ -29,12 +30,13 @@ hydra:
   help:
     app_name: vidar eval
     header: |
-      vidar eval: run a policy (policy=scripted|replay) in the MuJoCo ALOHA simulator on seeds seed, seed+1, ...
+      vidar eval: run a policy (policy=scripted|replay|vidar) in the MuJoCo ALOHA simulator on seeds seed, seed+1, ...
       and write results.json (success rate, reward-stage rates) and mp4 rollouts into the run folder.
     footer: |
       Examples:
         python -m vidar eval policy=scripted task=transfer_cube episodes=10
         python -m vidar eval policy=replay policy.run=outputs/train/<date> task=insertion split=randomized
+        python -m vidar eval policy=vidar policy.run=outputs/train/<date> reranker=action policy.candidates=4
     template: |
       ${hydra.help.header}
       == Config groups (choose with group=option) ==

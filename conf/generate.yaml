@@ -1,4 +1,8 @@
 # python -m vidar generate run=RUN_DIR: imagine videos with a trained run's video model.
+defaults:
+  - reranker: heuristic   # scores the K candidates (generate.json: scores, chosen); none: no ranking
+  - _self_
+
 run: ???             # a `python -m vidar train` run folder (holds config.yaml and video/<stage>/weights.safetensors)
 stage: null          # which stage's weights; null = the last stage of that run
 episode: null        # an HDF5 episode whose first frame conditions the video; null = the run's first target episode
@@ -9,6 +13,11 @@ num_frames: null     # null = the run's data.num_frames
 steps: null          # null = the run's video.sample_steps
 guidance_scale: null # null = the run's video.guidance_scale
 shift: null          # null = the run's video.sample_shift
+sampler: null        # euler | unipc; null = the run's video.sampler
+max_batch: null      # network rows per sampling call; null = all candidates at once
+idm_run: null        # the run whose IDM decodes candidates for reranker=action; null = run
+pretrained: null     # the run's backbone.pretrained, when its weights folder moved
+device: auto
 hydra:
   run:
     dir: outputs/generate/${now:%Y-%m-%d_%H-%M-%S}

@@ -21,6 +21,7 @@ video:               # the shared rectified-flow LightningModule (vidar.video.mo
   text_dropout: 0.1                # classifier-free-guidance dropout of the prompt
   guidance_scale: 2.0              # at sampling (Wan: 5)
   sample_steps: 20
+  sampler: euler                   # euler | unipc (diffusers' UniPCMultistepScheduler, Wan's and the authors')
   sample_shift: 3.0                # at sampling (Wan: 5)
   val_samples: 1                   # clips imagined and written (mp4 + PNG) at each validation
   ema_decay: null                  # e.g. 0.999 keeps an EMA of the weights (Lightning's EMAWeightAveraging)

@@ -12,9 +12,9 @@ import torch
 from conftest import ROOT
 from vidar.backbones.tiny_dit import TinyDiT
 from vidar.commands.generate import generate
-from vidar.commands.train import train, video_module
+from vidar.commands.train import train
+from vidar.runs import video_module
 from vidar.errors import ConfigError
-from vidar.rerank.heuristic import HeuristicReranker
 from vidar.video import flow
 
 
@@ -55,17 +55,6 @@ def test_ema_decay_trains_with_an_averaged_copy(compose_config, tmp_path):
     assert summary["video"][0]["global_step"] == 3
     checkpoint = torch.load(tmp_path / "video/finetune/checkpoints/last.ckpt", weights_only=True)
     assert any("EMAWeightAveraging" in key for key in checkpoint.get("callbacks", {}))
-
-
-def test_heuristic_reranker_rejects_a_block_that_appears_abruptly():
-    torch.manual_seed(0)
-    smooth = torch.linspace(-1, 1, 6)[:, None, None, None].expand(6, 3, 32, 32).clone()
-    popping = smooth.clone()
-    popping[3:, :, 8:16, 8:16] = 1.0  # a colour block appears from nowhere at frame 3
-    videos = torch.stack([popping, smooth, smooth])
-    reranker = HeuristicReranker(patch=8)
-    scores = reranker.score(videos, "any")
-    assert scores[1] > scores[0] and reranker.select(videos, "any") == 1  # tie between 1 and 2 -> lowest
 
 
 def readme_commands() -> list[str]:

@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from vidar.data.clips import ClipDataset, FrameDataset, clip_frame_indices
+from vidar.data.clips import ClipDataset, FrameDataset, clip_frame_indices, clip_frame_times
 from vidar.data.datamodule import VideoDataModule
 from vidar.data.embodiment import get_embodiment
 from vidar.data.episode import Episode
@@ -64,10 +64,15 @@ def test_clip_item_shapes_range_and_content(files):
     assert torch.allclose(item["video"][:, :, 4:], torch.full_like(item["video"][:, :, 4:], 200 / 127.5 - 1))
 
 
-def test_non_integer_fps_ratio_uses_nearest_grid_indices():
-    idx = clip_frame_indices(100, 50.0, 8.0, 5, start=3)
-    assert idx.tolist() == [3, 9, 16, 22, 28]
-    assert clip_frame_indices(10, 50.0, 8.0, 3, start=0).tolist() == [0, 6, 9]
+def test_a_rate_the_stored_rate_does_not_divide_is_resampled_evenly(files):
+    """50 Hz stored, 8 fps clips: frames at exact 1/8 s steps (blended), not nearest indices 6.25 steps apart."""
+    ds = ClipDataset(files, num_frames=8, fps=8, height=H, width=W, random_start=False)
+    item = ds[0]
+    expected = clip_frame_times(8, 8.0) * 50.0  # stored positions 0, 6.25, 12.5, ...
+    np.testing.assert_allclose(item["actions"][:, 0].numpy(), expected, atol=1e-5)
+    top = ((item["video"][:, 0, 0, 0] + 1) * 127.5).numpy()  # the top view's pixel value is its stored index
+    np.testing.assert_allclose(top, np.round(expected), atol=0.51)
+    assert np.allclose(np.diff(expected), 6.25) and clip_frame_indices(100, 10.0, 8.0, 8).tolist() == [0, 1, 2, 3, 5, 6, 7, 8]
 
 
 def test_random_starts_vary_and_fixed_starts_do_not(files):

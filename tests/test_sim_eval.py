@@ -16,12 +16,15 @@ from torch.utils.data import DataLoader, TensorDataset
 from vidar.builders import build_idm
 from vidar.callbacks import AlohaEvalCallback, IDMReplayFactory
 from vidar.commands.evaluate import evaluate
-from vidar.commands.train import identity
 from vidar.data.episode import Episode
-from vidar.errors import ConfigError, DataError
+from vidar.errors import ConfigError, DataError, PluginError
 from vidar.idm.base import IDMOutput, InverseDynamics
 from vidar.idm.module import IDMModule
-from vidar.policy import EpisodeContext, Policy, ReplayPolicy, ScriptedPolicy, build_policy, upsample_actions
+from vidar.policies import EpisodeContext, Policy, build_policy
+from vidar.policies.frames import to_control_rate
+from vidar.policies.replay import ReplayPolicy
+from vidar.policies.scripted import ScriptedPolicy
+from vidar.runs import identity
 from vidar.sim import experts
 from vidar.sim.env import CAMERAS, TASKS
 from vidar.sim.evaluate import evaluate_policy
@@ -50,7 +53,7 @@ def test_unknown_task_or_split_is_a_config_error_listing_the_choices(compose_con
         evaluate(compose_config("task=nope", command="eval"), tmp_path)
     with pytest.raises(ConfigError, match="unknown split 'night'; choose one of: clean, unseen_background, randomized"):
         evaluate_policy(ScriptedPolicy(), "transfer_cube", split="night", episodes=1)
-    with pytest.raises(ConfigError, match="unknown policy 'oracle'; choose one of: scripted, replay"):
+    with pytest.raises(PluginError, match="unknown policy 'oracle'; available: replay, scripted, vidar"):
         build_policy({"name": "oracle"})
     with pytest.raises(ConfigError, match="policy=replay needs policy.run"):
         build_policy(compose_config("policy=replay", command="eval").policy)
@@ -90,7 +93,8 @@ def fake_recorder(calls: list[dict]):
 def test_replay_policy_runs_the_idm_on_the_expert_frames_interpolated_to_50_hz(monkeypatch):
     calls: list[dict] = []
     monkeypatch.setattr(experts, "record_expert_episode", fake_recorder(calls))
-    policy = ReplayPolicy(ConstantIDM(), height=36, width=32, frame_stride=5, chunk=None)
+    policy = ReplayPolicy(ConstantIDM(), height=36, width=32, frame_stride=5, chunk=None, camera_height=24,
+                          camera_width=32)
     assert isinstance(policy, Policy)
     policy.reset(EpisodeContext("insertion", 7, "randomized", TASKS["insertion"]))
     assert calls == [dict(task="insertion", seed=7, split="randomized", height=24, width=32, frame_stride=5)]
@@ -101,7 +105,8 @@ def test_replay_policy_runs_the_idm_on_the_expert_frames_interpolated_to_50_hz(m
     np.testing.assert_allclose(plan[:, 3], expected, atol=1e-5)
     assert policy.imagined_frames().shape == (15, 36, 32, 3)
     np.testing.assert_allclose(policy.act(None, "")[0], plan[-1])  # past the end the last action is held
-    np.testing.assert_allclose(upsample_actions(np.eye(2, dtype=np.float32), 2), [[1, 0], [0.5, 0.5], [0, 1]])
+    np.testing.assert_allclose(to_control_rate(np.eye(2, dtype=np.float32), np.array([0, 0.04])),
+                               [[1, 0], [0.5, 0.5], [0, 1]])
 
 
 def test_replay_policy_loads_the_idm_of_a_training_run(compose_config, tmp_path):
@@ -145,17 +150,17 @@ def test_callback_logs_the_success_rate_and_keeps_videos_during_a_fit(tmp_path):
         seen.append(type(module).__name__)
         return ImaginingScripted(chunk=200)
 
-    callback = AlohaEvalCallback(factory, task="transfer_cube", episodes=1, every_n_epochs=1, video_episodes=1,
+    callback = AlohaEvalCallback(factory, task="transfer_cube", episodes=1, every_n_steps=2, video_episodes=1,
                                  video_stride=50, stop_on_success=True, **SMALL)
     trainer = L.Trainer(max_epochs=1, accelerator="cpu", logger=CSVLogger(tmp_path, name=""), callbacks=[callback],
                         enable_progress_bar=False, enable_model_summary=False, enable_checkpointing=False,
                         default_root_dir=tmp_path, log_every_n_steps=1)
     trainer.fit(TinyModule(), DataLoader(TensorDataset(torch.randn(4, 2)), batch_size=2))
-    assert seen == ["TinyModule"]  # once after the epoch; the end of training is the same step
+    assert seen == ["TinyModule"]  # once at step 2; the end of training is the same step
     assert float(trainer.callback_metrics["eval/success_rate"]) == 1.0
     metrics = (tmp_path / "version_0" / "metrics.csv").read_text()
     assert "eval/success_rate" in metrics and "eval/stage_4" in metrics
-    folder = tmp_path / "eval" / "epoch_000"
+    folder = tmp_path / "eval" / "step_000002"
     assert json.loads((folder / "results.json").read_text())["success_rate"] == 1.0
     frames = iio.imread(next((folder / "videos").glob("*.mp4")))
     # executed views aggregated (36 x 32), a 2-pixel gap, the imagined frame scaled to the same height (36 x 48)

@@ -52,6 +52,13 @@ def build_idm(node: DictConfig):
     return create_plugin("idm", node, InverseDynamics)
 
 
+def build_reranker(node: DictConfig):
+    """The reranker chosen by `reranker=NAME`."""
+    from vidar.rerank.base import Reranker
+
+    return create_plugin("reranker", node, Reranker)
+
+
 def build_logger(cfg: DictConfig, save_dir: Path):
     """The configured Lightning logger (csv by default), writing under `save_dir`."""
     if cfg.get("logger") is None:
@@ -93,9 +100,9 @@ def build_trainer(
         overrides["max_steps"] = int(max_steps)
     if isinstance(node.get("strategy"), dict):
         overrides["strategy"] = build_strategy(node.pop("strategy"), model)
-    return instantiate(
-        node,
-        logger=build_logger(cfg, stage_dir),
-        callbacks=build_callbacks(cfg, stage_dir / "checkpoints", ema_decay),
-        **overrides,
-    )
+    callbacks = build_callbacks(cfg, stage_dir / "checkpoints", ema_decay)
+    if node.get("enable_progress_bar", True):
+        from vidar.callbacks.progress import StepProgressBar
+
+        callbacks.append(StepProgressBar())
+    return instantiate(node, logger=build_logger(cfg, stage_dir), callbacks=callbacks, **overrides)

@@ -1,4 +1,4 @@
-"""The plugin registry: the one place that reads the entry points of backbones, IDMs and rerankers.
+"""The plugin registry: the one place that reads the entry points of backbones, IDMs, rerankers and policies.
 
 Listing reads names from package metadata without importing plugin code; a plugin is imported
 only when it is chosen, and a plugin that fails to import breaks only itself.
@@ -23,6 +23,7 @@ GROUPS: dict[str, str] = {
     "backbone": "vidar.backbones",
     "idm": "vidar.idms",
     "reranker": "vidar.rerankers",
+    "policy": "vidar.policies",
 }
 """Config group name -> entry-point group."""
 

@@ -50,6 +50,22 @@ class StageResult:
 
 IDENTITY_KEY = "vidar_identity"
 
+RUNTIME_PARAMS = frozenset({"pretrained", "gradient_checkpointing", "dtype"})
+"""Params that change where weights come from or how they run, not their shapes or meaning."""
+
+
+def same_model(stored: dict[str, str] | None, identity: dict[str, str]) -> bool:
+    """Whether two identities ({name, params as JSON}) name the same model, ignoring RUNTIME_PARAMS."""
+
+    def essence(ident: dict[str, str]) -> tuple[str | None, dict]:
+        try:
+            params = json.loads(ident.get("params") or "{}")
+        except (TypeError, ValueError):
+            params = {"<unparsed>": ident.get("params")}
+        return ident.get("name"), {k: v for k, v in params.items() if k not in RUNTIME_PARAMS}
+
+    return stored is not None and essence(stored) == essence(identity)
+
 
 class StampIdentity(L.Callback):
     """Writes what model a Lightning checkpoint belongs to (`identity`) into it, for `check_checkpoint`."""
@@ -73,7 +89,7 @@ def check_checkpoint(path: Path, identity: dict[str, str]) -> int:
         raise ConfigError(f"{path} is not a readable Lightning checkpoint ({exc}); move it away to restart "
                           "the stage from its beginning") from exc
     stored = checkpoint.get(IDENTITY_KEY)
-    if stored is not None and stored != identity:
+    if stored is not None and not same_model(stored, identity):
         raise ConfigError(
             f"{path} is a checkpoint of {stored}, not of {identity}; resume with the config that made it "
             "(same backbone / idm and params) or start a new run folder (another hydra.run.dir)"
@@ -128,7 +144,7 @@ def load_weights(module: torch.nn.Module, path: Path, identity: dict[str, str]) 
 
     with safe_open(str(path), framework="pt") as f:
         stored = json.loads((f.metadata() or {}).get("vidar", "{}"))
-    if stored != identity:
+    if not same_model(stored, identity):
         raise ConfigError(
             f"{path} holds weights of {stored or 'an unknown model'}, not of {identity}; "
             "use the same backbone/idm config as the run that made it, or start a new run folder"

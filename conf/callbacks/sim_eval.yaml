@@ -1,6 +1,7 @@
 # The default callbacks plus the ALOHA simulator evaluation (vidar.callbacks.AlohaEvalCallback):
-# python -m vidar train callbacks=sim_eval. It evaluates the IDM as a `replay` policy (the expert's
-# frames through the IDM being trained); modules it has no policy for (the video stages) are skipped.
+# the IDM is judged as a `replay` policy (the expert's frames through the IDM being trained), and the
+# video model as the full Vidar policy (pi = I o G, K candidates reranked) with the run's own IDM, which
+# `target=all` trains first (or idm_run=RUN's). It runs at the end of each stage (and every N steps).
 defaults:
   - default
   - _self_
@@ -8,22 +9,32 @@ defaults:
 aloha_eval:
   _target_: vidar.callbacks.AlohaEvalCallback
   policy_factory:
-    _target_: vidar.callbacks.IDMReplayFactory
-    height: ${data.height}        # the IDM's input size
-    width: ${data.width}
-    embodiment: ${data.embodiment}
-    frame_stride: 1
+    _target_: vidar.callbacks.RunPolicyFactory
+    data: ${data}                   # the IDM's input size, the clip rate and the embodiment
+    idm_run: null                   # a run whose IDM decodes the video model's frames; null = this run's idm/
+    frame_stride: 1                 # replay: the IDM sees every k-th 50 Hz step
+    camera_height: ${oc.select:data.generate.height,120}   # render size: what the training episodes were recorded at
+    camera_width: ${oc.select:data.generate.width,160}
+    policy:                         # the Vidar policy's settings (conf/policy/vidar.yaml has them all)
+      candidates: 4
+      reranker: ${reranker}
+      mode: receding_horizon
+      replan_every: null
+      steps: null
+      guidance_scale: null
+      sampler: null
   task: transfer_cube
   split: clean
   episodes: 2
   seed: 100000                    # far from collection seeds (0, 1, ...)
-  height: 120                     # per-camera render size of the rollout videos
-  width: 160
+  height: ${oc.select:data.generate.height,120}   # per-camera render size (the training episodes')
+  width: ${oc.select:data.generate.width,160}
   max_steps: 400
   video_episodes: 1
   video_stride: 2                 # one video frame every N steps
   video_view: all                 # all (three views aggregated) | top
   instruction: null               # null = the task's default instruction
   stop_on_success: true
-  every_n_epochs: 5               # null: only at the end of training
+  every_n_steps: null             # also evaluate every N optimizer steps; null: only at the end of a stage
   at_train_end: true
+  skip_stages: [pretrain]         # stage folders not evaluated (pre-training is on other tasks)

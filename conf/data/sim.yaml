@@ -31,7 +31,7 @@ idm_eval:                                 # held-out splits the IDM is scored on
     root: ${data.cache}/sim/heldout/transfer_cube_randomized
     generate: {kind: sim, task: transfer_cube, episodes: 2, split: randomized, seed: 2000, height: 120, width: 160, frame_stride: 5}
 num_frames: 8            # frames per clip, the first one is the conditioning observation
-fps: 8                   # clips are downsampled to this rate (paper: 8)
+fps: 10                  # clips at the stored 10 Hz (frame_stride 5); the paper uses 8 where the stored rate allows
 height: 72               # aggregated frame (640x720 at full scale)
 width: 64
 batch_size: 4

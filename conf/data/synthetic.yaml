@@ -20,7 +20,7 @@ mixture:                                  # pre-training datasets; weight null =
     generate: {kind: synthetic, episodes: 4, num_steps: 100, seed: 200, style: 2, instruction: reach forward}
 idm_eval: {}                              # held-out splits the IDM is scored on, by name: {NAME: {root, generate}}
 num_frames: 8            # frames per clip, the first one is the conditioning observation
-fps: 8                   # clips are downsampled to this rate (paper: 8)
+fps: 10                  # clips at 50/5 Hz (rates that do not divide the stored one are resampled; paper: 8)
 height: 72               # aggregated frame (640x720 at full scale)
 width: 64
 batch_size: 4

@@ -1,9 +1,10 @@
-"""Evaluate the model being trained in the MuJoCo ALOHA simulator, every N epochs and at the end of training.
+"""Evaluate the model being trained in the MuJoCo ALOHA simulator, every N steps and at the end of training.
 
 The callback does not know what it evaluates: `policy_factory(module)` turns the LightningModule into a
-`vidar.policy.Policy` (or returns None when it cannot, and the callback stays idle for that module).
+`vidar.policies.Policy` (or returns None when it cannot, and the callback stays idle for that module).
 `IDMReplayFactory` makes a `replay` policy from an IDM module's live model, so an IDM is judged on the
-expert's own frames while it trains; the full vidar policy (pi = I o G) will bring its own factory.
+expert's own frames while it trains; `RunPolicyFactory` adds the full Vidar policy (pi = I o G) for the
+video model, with the IDM of the same run (trained first by `target=all`) or of `idm_run`.
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ import lightning as L
 import torch
 
 from vidar.errors import ConfigError
-from vidar.policy import Policy, ReplayPolicy
+from vidar.policies.base import Policy
+from vidar.policies.replay import ReplayPolicy
 from vidar.sim.evaluate import EVAL_SEED, check_task_split, evaluate_policy
 
 log = logging.getLogger(__name__)
@@ -34,7 +36,7 @@ class IDMReplayFactory:
     """
 
     def __init__(self, height: int, width: int, frame_stride: int = 1, chunk: int | None = 100,
-                 camera_height: int | None = None, camera_width: int | None = None, embodiment: str = "aloha") -> None:
+                 camera_height: int = 120, camera_width: int = 160, embodiment: str = "aloha") -> None:
         self.kwargs = dict(height=height, width=width, frame_stride=frame_stride, chunk=chunk,
                            camera_height=camera_height, camera_width=camera_width, embodiment=embodiment)
 
@@ -45,6 +47,45 @@ class IDMReplayFactory:
         if not isinstance(model, InverseDynamics):
             return None
         return ReplayPolicy(model, **self.kwargs)
+
+
+class RunPolicyFactory(IDMReplayFactory):
+    """IDM modules -> `replay`; video modules -> the Vidar policy over the live video model and a trained IDM.
+
+    The IDM comes from `idm_run` (a run folder), else from the run being trained (the `idm/` folder next to
+    `video/`); with neither, the video model is not evaluated. `policy` holds the Vidar policy's settings
+    (conf/policy/vidar.yaml's keys) and `data` the run's data node (clip rate, frame size, embodiment).
+    """
+
+    def __init__(self, data: Any, policy: Any, idm_run: str | None = None, frame_stride: int = 1,
+                 chunk: int | None = 100, camera_height: int = 120, camera_width: int = 160) -> None:
+        super().__init__(height=data.height, width=data.width, frame_stride=frame_stride, chunk=chunk,
+                         camera_height=camera_height, camera_width=camera_width, embodiment=data.embodiment)
+        self.data, self.policy, self.idm_run = data, policy, idm_run
+        self._idm: tuple[str, Any] | None = None
+
+    def __call__(self, module: L.LightningModule) -> Policy | None:
+        from vidar.policies.vidar import from_parts
+        from vidar.video.module import VideoDiffusionModule
+
+        if not isinstance(module, VideoDiffusionModule):
+            return super().__call__(module)
+        idm = self.idm(module)
+        return None if idm is None else from_parts(module, idm, self.data, self.policy)
+
+    def idm(self, module: L.LightningModule):
+        """The trained IDM to decode with (loaded once per run folder), or None when there is none yet."""
+        from vidar.runs import has_idm, load_idm
+
+        run = self.idm_run
+        if run is None and module._trainer is not None:  # <run>/video/<stage> is where the stage trains
+            run = str(Path(module.trainer.default_root_dir).resolve().parents[1])
+        if run is None or not has_idm(run) or not (Path(run) / "config.yaml").is_file():
+            return None
+        if self._idm is None or self._idm[0] != run:
+            model, _ = load_idm(run, module.device)
+            self._idm = (run, model)
+        return self._idm[1]
 
 
 def resolve_factory(factory: PolicyFactory | str) -> PolicyFactory:
@@ -61,11 +102,12 @@ def resolve_factory(factory: PolicyFactory | str) -> PolicyFactory:
 
 
 class AlohaEvalCallback(L.Callback):
-    """Run `vidar.sim.evaluate.evaluate_policy` every `every_n_epochs` epochs and when training ends.
+    """Run `vidar.sim.evaluate.evaluate_policy` every `every_n_steps` steps and when training ends.
 
     Logs `eval/success_rate` and `eval/stage_<k>` (rate of reaching reward stage k) through the trainer's
     loggers at the current global step, adds them to `trainer.callback_metrics`, and keeps results.json and
-    the rollout videos under `<default_root_dir>/eval/epoch_XXX/`. Only the global-zero process evaluates.
+    the rollout videos under `<default_root_dir>/eval/step_XXXXXX/`. Only the global-zero process evaluates.
+    `skip_stages` names stage folders (e.g. `pretrain`) whose modules are not evaluated.
     """
 
     def __init__(
@@ -83,17 +125,19 @@ class AlohaEvalCallback(L.Callback):
         video_view: str = "all",
         instruction: str | None = None,
         stop_on_success: bool = True,
-        every_n_epochs: int | None = 1,
+        every_n_steps: int | None = None,
         at_train_end: bool = True,
+        skip_stages: tuple[str, ...] | list[str] = (),
     ) -> None:
         super().__init__()
         check_task_split(task, split)
-        if every_n_epochs is not None and int(every_n_epochs) < 1:
-            raise ConfigError(f"every_n_epochs must be a positive integer or null (only at the end), "
-                              f"got {every_n_epochs}")
+        if every_n_steps is not None and int(every_n_steps) < 1:
+            raise ConfigError(f"every_n_steps must be a positive integer or null (only at the end), "
+                              f"got {every_n_steps}")
         self.policy_factory = resolve_factory(policy_factory)
-        self.every_n_epochs = None if every_n_epochs is None else int(every_n_epochs)
+        self.every_n_steps = None if every_n_steps is None else int(every_n_steps)
         self.at_train_end = at_train_end
+        self.skip_stages = tuple(skip_stages or ())
         self.settings = dict(task=task, split=split, episodes=int(episodes), seed=int(seed), height=int(height),
                              width=int(width), max_steps=int(max_steps), video_episodes=int(video_episodes),
                              video_stride=int(video_stride), video_view=video_view, instruction=instruction,
@@ -102,28 +146,32 @@ class AlohaEvalCallback(L.Callback):
         self._evaluated_step: int | None = None
         self._idle_noted = False
 
-    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        """Evaluate after every `every_n_epochs`-th epoch."""
-        if self.every_n_epochs and (trainer.current_epoch + 1) % self.every_n_epochs == 0:
-            self.run(trainer, pl_module, trainer.current_epoch)
+    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
+                           batch_idx: int) -> None:
+        """Evaluate after every `every_n_steps`-th optimizer step."""
+        if self.every_n_steps and trainer.global_step % self.every_n_steps == 0 \
+                and self._evaluated_step != trainer.global_step:
+            self.run(trainer, pl_module)
 
     def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        """Evaluate the final model, unless the last epoch's evaluation already saw this step."""
+        """Evaluate the final model, unless an evaluation already saw this step."""
         if self.at_train_end and self._evaluated_step != trainer.global_step:
-            # the fit loop has counted the last epoch as completed by now: it was epoch current_epoch - 1
-            self.run(trainer, pl_module, max(trainer.current_epoch - 1, 0))
+            self.run(trainer, pl_module)
 
-    def run(self, trainer: L.Trainer, pl_module: L.LightningModule, epoch: int) -> dict[str, Any] | None:
+    def run(self, trainer: L.Trainer, pl_module: L.LightningModule, epoch: int | None = None) -> dict[str, Any] | None:
         """One evaluation of the module as it is now; returns the results (None when idle or not rank 0)."""
         if trainer.sanity_checking or not trainer.is_global_zero:
             return None
+        if Path(trainer.default_root_dir).name in self.skip_stages:
+            return None
+        epoch = trainer.current_epoch if epoch is None else epoch
         policy = self.policy_factory(pl_module)
         if policy is None:
             if not self._idle_noted:
                 log.info("AlohaEvalCallback: no policy for %s; not evaluating it", type(pl_module).__name__)
                 self._idle_noted = True
             return None
-        out = Path(trainer.default_root_dir) / "eval" / f"epoch_{epoch:03d}"
+        out = Path(trainer.default_root_dir) / "eval" / f"step_{trainer.global_step:06d}"
         was_training = pl_module.training
         pl_module.eval()
         try:
@@ -141,8 +189,9 @@ class AlohaEvalCallback(L.Callback):
             trainer.callback_metrics[key] = torch.tensor(value)
         self._evaluated_step = trainer.global_step
         self.history.append({"epoch": epoch, "step": trainer.global_step, **metrics, "folder": str(out)})
-        log.info("epoch %d step %d: %s success rate %.2f (%s)", epoch, trainer.global_step, self.settings["task"],
-                 results["success_rate"], out)
+        log.info("step %d: %s %s/%s success rate %.2f over %d episodes (results and videos in %s)",
+                 trainer.global_step, type(policy).__name__, self.settings["task"], self.settings["split"],
+                 results["success_rate"], results["episodes"], out)
         return results
 
     def state_dict(self) -> dict[str, Any]:

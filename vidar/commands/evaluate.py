@@ -20,7 +20,7 @@ except ImportError:
 
 def evaluate(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     """Roll `cfg.policy` out on seeds cfg.seed, cfg.seed+1, ...; results.json and videos go into `run_dir`."""
-    from vidar.policy import build_policy
+    from vidar.policies import build_policy
     from vidar.sim.evaluate import check_task_split, evaluate_policy
 
     check_task_split(cfg.task, cfg.split)  # before a policy loads any weights

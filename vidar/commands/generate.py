@@ -1,4 +1,4 @@
-"""`python -m vidar generate run=RUN`: K imagined videos from an episode's first observation."""
+"""`python -m vidar generate run=RUN`: K imagined videos from an episode's first observation, reranked."""
 
 from __future__ import annotations
 
@@ -8,56 +8,56 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-from vidar import builders
-from vidar.commands.train import identity, target_source, video_module
 from vidar.data.embodiment import get_embodiment
 from vidar.data.hdf5 import list_episodes, read_episode
 from vidar.data.observation import aggregate, build_prompt
-from vidar.errors import ConfigError
-from vidar.stages import WEIGHTS, load_weights, read_run_config
+from vidar.data.sources import target_source
+from vidar.policies.frames import FrameDecoder
+from vidar.policies.vidar import build_reranker
+from vidar.rerank.base import Candidates
+from vidar.runs import has_idm, load_idm, load_video, video_stage_weights
 from vidar.video.io import to_uint8_frames, write_mp4, write_strip
 
 log = logging.getLogger(__name__)
 
 
-def load_run(run: Path, stage: str | None) -> tuple[DictConfig, Path]:
-    """A training run's config and the weights of one of its video stages."""
-    train_cfg = read_run_config(run, "run")
-    stages = list((train_cfg.get("stage") or {}).keys())
-    name = stage or (stages[-1] if stages else None)
-    weights = run / "video" / str(name) / WEIGHTS
-    if not weights.is_file():
-        raise ConfigError(f"{weights} does not exist; finished video stages of this run: "
-                          f"{[s for s in stages if (run / 'video' / s / WEIGHTS).is_file()] or 'none'}")
-    return train_cfg, weights
-
-
 def generate(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
-    """Write K candidate videos (mp4 + PNG strip) and a summary into `run_dir`."""
-    train_cfg, weights = load_run(Path(cfg.run).expanduser(), cfg.stage)
+    """Write K candidate videos (mp4 + PNG strip), their scores and the chosen index into `run_dir`."""
+    run = Path(cfg.run).expanduser()
+    module, train_cfg = load_video(run, cfg.stage, cfg.get("device", "auto"), pretrained=cfg.get("pretrained"))
     d = train_cfg.data
-    module = video_module(train_cfg, builders.build_backbone(train_cfg.backbone), OmegaConf.create({}))
-    load_weights(module, weights, identity(train_cfg.backbone))
-    module.eval()
-
     episode_path = Path(cfg.episode) if cfg.episode else list_episodes(target_source(d)["root"])[0]
     episode = read_episode(episode_path, instruction=cfg.instruction or d.get("instruction"))
     spec = get_embodiment(episode.embodiment)
     first = aggregate({name: view[:1] for name, view in episode.views.items()}, spec, d.height, d.width)
     first = torch.from_numpy(first).permute(0, 3, 1, 2).float() / 127.5 - 1
-    prompt = build_prompt(spec, cfg.instruction or episode.instruction)
+    instruction = cfg.instruction or episode.instruction
+    prompt = build_prompt(spec, instruction)
     seeds = [cfg.seed + k for k in range(cfg.samples)]
-    videos = module.generate(first, [prompt], num_frames=cfg.num_frames or d.num_frames, seeds=seeds,
-                             steps=cfg.steps, guidance_scale=cfg.guidance_scale, shift=cfg.shift)[0]
+    pipeline = module.pipeline(steps=cfg.steps, guidance_scale=cfg.guidance_scale, shift=cfg.shift,
+                               sampler=cfg.get("sampler"), max_batch=cfg.get("max_batch"))
+    device = next(module.parameters()).device
+    videos = pipeline(first.to(device), [prompt], num_frames=cfg.num_frames or d.num_frames, seeds=seeds)[0].cpu()
+
+    ranking, reranker = None, build_reranker(cfg.get("reranker"))
+    if reranker is not None and len(seeds) > 1:
+        idm_run = cfg.get("idm_run") or run
+        decoder = FrameDecoder(load_idm(idm_run, device)[0]) if has_idm(idm_run) else None
+        ranking = reranker.rank(Candidates(videos, first[0], instruction, d.fps, spec, decode=decoder))
     outputs = []
     for seed, video in zip(seeds, videos):
         frames = to_uint8_frames(video)
         outputs.append(str(write_mp4(run_dir / f"sample_seed{seed}.mp4", frames, d.fps)))
         write_strip(run_dir / f"sample_seed{seed}.png", frames)
-    summary = {"weights": str(weights), "episode": str(episode_path), "prompt": prompt, "seeds": seeds,
-               "videos": outputs}
+    summary = {"weights": str(video_stage_weights(run, train_cfg, cfg.stage)), "episode": str(episode_path),
+               "prompt": prompt, "seeds": seeds, "videos": outputs,
+               "reranker": None if ranking is None else str(cfg.reranker.name),
+               "scores": None if ranking is None else [float(s) for s in ranking.scores],
+               "details": None if ranking is None else ranking.details,
+               "chosen": 0 if ranking is None else ranking.best}
     (run_dir / "generate.json").write_text(json.dumps(summary, indent=2))
-    print(f"wrote {len(outputs)} videos to {run_dir}")
+    chosen = f"; {cfg.reranker.name} keeps seed {seeds[summary['chosen']]}" if ranking is not None else ""
+    print(f"wrote {len(outputs)} videos to {run_dir}{chosen}")
     return summary

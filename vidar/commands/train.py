@@ -1,4 +1,4 @@
-"""`python -m vidar train`: the video model stage by stage, then the inverse dynamics model."""
+"""`python -m vidar train`: the inverse dynamics model, then the video model stage by stage, then the policy's score."""
 
 from __future__ import annotations
 
@@ -15,63 +15,17 @@ from omegaconf import DictConfig, OmegaConf
 from vidar import builders
 from vidar.data.datamodule import FrameDataModule, VideoDataModule
 from vidar.data.embodiment import get_embodiment
-from vidar.data.synthetic import ensure_synthetic_dataset
+from vidar.data.sources import prepare_source, target_source
 from vidar.errors import ConfigError
+from vidar.runs import identity, video_module
 from vidar.stages import RUN_CONFIG, StageResult, run_stage
 from vidar.training.distributed import require_strategy
 from vidar.video.cache import EncodingCache, backbone_key
-from vidar.video.module import VideoDiffusionModule
 
 log = logging.getLogger(__name__)
 
 TARGETS = ("video", "idm", "all")
 STAGE_DATA = ("target", "mixture")
-
-
-GENERATORS = ("synthetic", "sim")
-
-
-def generate_source(root: Path, generate: dict[str, Any]) -> None:
-    """Make the missing episodes of a source: rendered synthetic ones, or scripted simulator demos.
-
-    A lock file beside the folder makes concurrent processes (DDP ranks, SLURM tasks, parallel sweep
-    jobs sharing a cache) take turns: the first one generates, the others then find the episodes made.
-    """
-    from filelock import FileLock
-
-    root.parent.mkdir(parents=True, exist_ok=True)
-    with FileLock(str(root.parent / f".{root.name}.lock")):
-        _generate(root, generate)
-
-
-def _generate(root: Path, generate: dict[str, Any]) -> None:
-    settings = dict(generate)
-    kind = settings.pop("kind", "synthetic")
-    if kind == "synthetic":
-        ensure_synthetic_dataset(root, **settings)
-    elif kind == "sim":
-        from vidar.sim.collect import collect_episodes
-
-        collect_episodes(out=root, **settings)
-    else:
-        raise ConfigError(f"data generate.kind={kind!r} is not one of {', '.join(GENERATORS)}")
-
-
-def prepare_source(source: DictConfig | dict) -> dict[str, Any]:
-    """A data source {root, instruction, weight}; a source with `generate` is made on first use."""
-    source = builders.plain(source)
-    root = Path(str(source["root"])).expanduser()
-    generate = source.get("generate")
-    if generate:
-        generate_source(root, generate)
-    return {"root": str(root), "instruction": source.get("instruction"), "weight": source.get("weight")}
-
-
-def target_source(data: DictConfig) -> dict[str, Any]:
-    """The target demonstrations: data.root (+ data.generate, data.instruction)."""
-    return prepare_source(
-        {"root": data.root, "instruction": data.get("instruction"), "generate": data.get("generate")}
-    )
 
 
 def stage_sources(name: str, stage: DictConfig, data: DictConfig) -> list[dict[str, Any]]:
@@ -99,28 +53,6 @@ def video_datamodule(sources: list[dict[str, Any]], cfg: DictConfig) -> VideoDat
     )
 
 
-def identity(node: DictConfig) -> dict[str, str]:
-    """What a set of weights belongs to: the plugin name and its params."""
-    return {"name": str(node.name), "params": json.dumps(builders.plain(node.get("params")) or {}, sort_keys=True)}
-
-
-def video_module(cfg: DictConfig, backbone, stage: DictConfig) -> VideoDiffusionModule:
-    """The shared video LightningModule for one stage: optimizer from the stage, else the backbone's optim node."""
-    optim, v = cfg.backbone.get("optim") or {}, cfg.video
-
-    def pick(key: str, default: float):
-        return stage.get(key) if stage.get(key) is not None else optim.get(key, default)
-
-    return VideoDiffusionModule(
-        backbone, lr=pick("lr", 2e-5), warmup_steps=pick("warmup_steps", 200),
-        weight_decay=optim.get("weight_decay", 0.1),
-        timestep_sampler=v.timestep_sampler, timestep_shift=v.timestep_shift, logit_mean=v.logit_mean,
-        logit_std=v.logit_std, text_dropout=v.text_dropout, guidance_scale=v.guidance_scale,
-        sample_steps=v.sample_steps, sample_shift=v.sample_shift, fps=cfg.data.fps, val_samples=v.val_samples,
-        encoding_cache=encoding_cache(cfg, backbone),
-    )
-
-
 def encoding_cache(cfg: DictConfig, backbone) -> EncodingCache | None:
     """The disk cache of latents and text embeddings that `video.encoding_cache` asks for (auto: frozen encoders)."""
     setting = cfg.video.get("encoding_cache", "auto")
@@ -144,7 +76,7 @@ def train_video(cfg: DictConfig, run_dir: Path) -> list[StageResult]:
     backbone = builders.build_backbone(cfg.backbone)
     results = []
     for name, stage in stages.items():
-        module = video_module(cfg, backbone, stage)
+        module = video_module(cfg, backbone, stage, encoding_cache(cfg, backbone))
         datamodule = video_datamodule(stage_sources(name, stage, cfg.data), cfg)
         results.append(run_stage(
             name, module, datamodule, run_dir / "video" / name,
@@ -188,6 +120,18 @@ def train_idm(cfg: DictConfig, run_dir: Path) -> StageResult:
     return result
 
 
+def evaluations(run_dir: Path) -> list[dict[str, Any]]:
+    """The latest simulator evaluation of each stage of a run (the callback's eval/step_*/results.json)."""
+    found = []
+    for folder in [run_dir / "idm", *sorted((run_dir / "video").glob("*"))]:
+        latest = sorted(folder.glob("eval/step_*/results.json"))
+        if latest:
+            results = json.loads(latest[-1].read_text())
+            found.append({"stage": folder.name, "folder": str(latest[-1].parent), **{
+                k: results[k] for k in ("policy", "task", "split", "episodes", "success_rate")}})
+    return found
+
+
 def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     """Train what `cfg.target` names, in `run_dir`; returns (and writes) a summary."""
     if cfg.target not in TARGETS:
@@ -195,14 +139,19 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     require_strategy(cfg.trainer.get("strategy"))
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     run_dir.mkdir(parents=True, exist_ok=True)
+    if rank_zero_only.rank == 0:  # written first, so a run still training can be generated from and evaluated
+        OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=False)
     summary: dict[str, Any] = {"target": cfg.target, "run_dir": str(run_dir)}
+    if cfg.target in ("idm", "all"):  # first: the video stages' simulator evaluation decodes with this IDM
+        r = train_idm(cfg, run_dir)
+        summary["idm"] = r.__dict__ | {"folder": str(r.folder), "weights": str(r.weights)}
     if cfg.target in ("video", "all"):
         summary["video"] = [r.__dict__ | {"folder": str(r.folder), "weights": str(r.weights)}
                             for r in train_video(cfg, run_dir)]
-    if cfg.target in ("idm", "all"):
-        r = train_idm(cfg, run_dir)
-        summary["idm"] = r.__dict__ | {"folder": str(r.folder), "weights": str(r.weights)}
     if rank_zero_only.rank == 0:  # one writer under DDP
+        summary["evaluations"] = evaluations(run_dir)
         (run_dir / "train_summary.json").write_text(json.dumps(summary, indent=2))
-        OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=False)
+        for line in summary["evaluations"]:
+            print(f"{line['policy']} on {line['task']}/{line['split']}: success rate {line['success_rate']:.2f} over "
+                  f"{line['episodes']} episodes (rollout videos: {line['folder']}/videos)")
     return summary

@@ -18,22 +18,51 @@ from vidar.errors import DataError
 log = logging.getLogger(__name__)
 
 
+def clip_frame_times(num_frames: int, fps: float) -> np.ndarray:
+    """Seconds after its first frame of every frame of a clip at `fps`: the even grid the video model learns.
+
+    Training clips are sampled on it and the policy times imagined frames with it, so a generated frame's
+    action is executed at the time the model meant.
+    """
+    return np.arange(num_frames) / float(fps)
+
+
+def clip_positions(num_steps: int, source_fps: float, target_fps: float, num_frames: int, start: int = 0) -> np.ndarray:
+    """Positions (fractional stored-step indices) of a clip's frames from `start`, clamped to the episode."""
+    return np.minimum(start + clip_frame_times(num_frames, target_fps) * source_fps, num_steps - 1)
+
+
 def clip_frame_indices(
     num_steps: int, source_fps: float, target_fps: float, num_frames: int, start: int = 0
 ) -> np.ndarray:
-    """Nearest frame indices of a uniform time grid at `target_fps` from `start`, clamped to the episode."""
-    t = start + (source_fps / target_fps) * np.arange(num_frames)
-    return np.minimum(np.floor(t + 0.5).astype(np.int64), num_steps - 1)
+    """The stored frame at or before each clip frame's position (the frame itself when the rate divides evenly)."""
+    return np.floor(clip_positions(num_steps, source_fps, target_fps, num_frames, start) + 1e-6).astype(np.int64)
 
 
 def clip_span(source_fps: float, target_fps: float, num_frames: int) -> int:
-    """Number of episode steps a clip covers, first and last frame included."""
-    return int(np.floor((num_frames - 1) * source_fps / target_fps + 0.5)) + 1
+    """Number of episode steps a clip covers, first and last frame (and the one it is blended with) included."""
+    return int(np.ceil((num_frames - 1) * source_fps / target_fps - 1e-6)) + 1
 
 
 def max_clip_start(num_steps: int, source_fps: float, target_fps: float, num_frames: int) -> int:
     """Largest start index whose clip fits in the episode (0 when the episode is too short)."""
     return max(num_steps - clip_span(source_fps, target_fps, num_frames), 0)
+
+
+def resample(values: np.ndarray, positions: np.ndarray, stored: np.ndarray) -> np.ndarray:
+    """Values [N, ...] at stored indices `stored` -> values at fractional `positions`, linear in between.
+
+    uint8 frames are blended and rounded: a rate the stored rate does not divide is resampled evenly,
+    never picked as uneven frame indices.
+    """
+    lo = np.clip(np.searchsorted(stored, np.floor(positions + 1e-6), side="left"), 0, len(stored) - 1)
+    hi = np.minimum(lo + 1, len(stored) - 1)
+    weight = np.clip(positions - stored[lo], 0.0, 1.0)
+    if np.all(weight < 1e-6):
+        return values[lo]
+    w = weight.reshape(-1, *([1] * (values.ndim - 1)))
+    blended = (1 - w) * values[lo].astype(np.float64) + w * values[hi].astype(np.float64)
+    return np.round(blended).astype(np.uint8) if values.dtype == np.uint8 else blended.astype(values.dtype)
 
 
 def to_model_range(frames: np.ndarray) -> torch.Tensor:
@@ -141,7 +170,9 @@ class ClipDataset(Dataset):
         file_idx = index // self.samples_per_episode
         meta = self.store.meta[file_idx]
         steps, src_fps = meta["num_steps"], meta["fps"]
-        indices = clip_frame_indices(steps, src_fps, self.fps, self.num_frames, self.start_of(index))
+        start = self.start_of(index)
+        positions = clip_positions(steps, src_fps, self.fps, self.num_frames, start)
+        indices = clip_frame_indices(steps, src_fps, self.fps, self.num_frames, start)
         needed = clip_span(src_fps, self.fps, self.num_frames)
         if steps < needed and file_idx not in self._warned:
             self._warned.add(file_idx)
@@ -149,14 +180,16 @@ class ClipDataset(Dataset):
                 "%s: %d steps is shorter than a clip (%d steps); the last frame and action are repeated",
                 self.store.files[file_idx], steps, needed,
             )
-        frames, action, qpos, prompt = self.store.load(file_idx, indices)
+        stored = np.unique(np.concatenate([indices, np.minimum(indices + 1, steps - 1)]))
+        frames, action, qpos, prompt = self.store.load(file_idx, stored)
+        frames, action, qpos = (resample(v, positions, stored) for v in (frames, action, qpos))
         return {
             "video": to_model_range(frames),
             "prompt": prompt,
             "actions": torch.from_numpy(np.ascontiguousarray(action)),
             "qpos": torch.from_numpy(np.ascontiguousarray(qpos)),
             "frame_indices": torch.from_numpy(indices),
-            "clip_key": f"{self.store.fingerprints[file_idx]}|{','.join(map(str, indices.tolist()))}",
+            "clip_key": f"{self.store.fingerprints[file_idx]}|{','.join(f'{p:g}' for p in positions.tolist())}",
         }
 
 

@@ -29,6 +29,8 @@ class EmbodimentSpec:
     robot: str
     cameras: tuple[CameraSpec, ...]
     action_names: tuple[str, ...]
+    action_low: tuple[float, ...] = ()
+    action_high: tuple[float, ...] = ()
 
     @property
     def action_dim(self) -> int:
@@ -39,6 +41,13 @@ class EmbodimentSpec:
     def gripper_indices(self) -> tuple[int, ...]:
         """Indices of the gripper entries of the action vector."""
         return tuple(i for i, n in enumerate(self.action_names) if n.endswith("gripper"))
+
+    @property
+    def action_limits(self) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
+        """(low, high) of every action entry (joint limits; grippers 0..1), or None when the spec has none."""
+        if not self.action_low:
+            return None
+        return self.action_low, self.action_high
 
     @property
     def camera_names(self) -> tuple[str, ...]:
@@ -67,6 +76,9 @@ ALOHA = EmbodimentSpec(
         CameraSpec("right_wrist", "a movable right arm camera", movable=True, aliases=("cam_right_wrist",)),
     ),
     action_names=tuple(f"{side}_{joint}" for side in ("left", "right") for joint in _ALOHA_ARM),
+    # the ViperX 300s joint ranges of gym-aloha's MJCF (AlohaSim.action_low/high; a test keeps them equal)
+    action_low=(-3.1416, -1.85, -1.7628, -3.1416, -1.8675, -3.1416, 0.0) * 2,
+    action_high=(3.1416, 1.2566, 1.6057, 3.1416, 2.234, 3.1416, 1.0) * 2,
 )
 
 EMBODIMENTS: dict[str, EmbodimentSpec] = {ALOHA.name: ALOHA}

@@ -192,6 +192,7 @@ def _meta(path: Path, f: h5py.File, embodiment: str | None) -> dict[str, Any]:
     return {
         "num_steps": int(steps),
         "cameras": list(images.keys()),
+        "image_shapes": {name: tuple(int(n) for n in ds.shape) for name, ds in images.items()},
         "instruction": _attr(f, "instruction"),
         "fps": float(fps) if fps is not None else ACT_FPS,
         "fps_from_file": fps is not None,

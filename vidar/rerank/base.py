@@ -1,15 +1,24 @@
-"""The reranker interface: (K candidate videos, instruction) -> K scores; the highest wins, ties to the lowest index.
+"""The reranker interface: K imagined candidates (+ the observation they start from) -> K scores and details.
 
-A reranker is registered under the entry-point group `vidar.rerankers` and built with the keyword
-arguments of its Hydra node `reranker.params`.
+A reranker is registered under the entry-point group `vidar.rerankers`, built with the keyword arguments
+of its Hydra node `reranker.params`, and asked `rank(candidates)`; the highest score wins and a tie goes
+to the lowest index (the paper's rule). `details` holds, per candidate, the named terms behind its score,
+which the policy logs. A reranker that needs the actions of every candidate (e.g. `action`) reads
+`candidates.actions()`: they are decoded once by the policy's inverse dynamics model and reused for the
+chosen candidate.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
+
+from vidar.data.embodiment import ALOHA, EmbodimentSpec
+from vidar.errors import ConfigError
 
 
 def best_index(scores: Tensor) -> int:
@@ -20,13 +29,83 @@ def best_index(scores: Tensor) -> int:
     return int(torch.nonzero(scores == best)[0, 0])
 
 
+ActionDecoder = Callable[[Tensor], Tensor]
+"""frames [T, 3, H, W] in [-1, 1] -> real-unit actions [T, A] (one per frame)."""
+
+
+@dataclass
+class Candidates:
+    """What a reranker judges: K videos imagined from one observation for one instruction."""
+
+    videos: Tensor
+    """[K, T, 3, H, W] in [-1, 1]; frame 0 is the conditioning observation."""
+    observation: Tensor
+    """[3, H, W] in [-1, 1]: the unified frame the videos start from."""
+    instruction: str
+    fps: float = 8.0
+    embodiment: EmbodimentSpec = ALOHA
+    decode: ActionDecoder | None = None
+    _actions: Tensor | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.videos.dim() != 5 or self.videos.shape[2] != 3:
+            raise ValueError(f"candidate videos must be [K, T, 3, H, W], got {tuple(self.videos.shape)}")
+        if self.observation.shape != self.videos.shape[2:]:
+            raise ValueError(f"the observation {tuple(self.observation.shape)} does not match the videos' frames "
+                             f"{tuple(self.videos.shape[2:])}")
+
+    def __len__(self) -> int:
+        return self.videos.shape[0]
+
+    def actions(self) -> Tensor:
+        """Every candidate's actions [K, T, A], decoded once (needs `decode`)."""
+        if self._actions is None:
+            if self.decode is None:
+                raise ConfigError("this reranker scores decoded actions, but no inverse dynamics model was given; "
+                                  "use it inside the vidar policy (policy=vidar) or pass `decode`")
+            self._actions = torch.stack([self.decode(video) for video in self.videos])
+        return self._actions
+
+
+@dataclass
+class Ranking:
+    """K scores (higher is better) and, per candidate, the named terms behind each score."""
+
+    scores: Tensor
+    details: list[dict[str, float]]
+
+    @property
+    def best(self) -> int:
+        """The candidate to keep."""
+        return best_index(self.scores)
+
+    @staticmethod
+    def from_terms(terms: Mapping[str, Tensor], weights: Mapping[str, float]) -> Ranking:
+        """score = sum of weight * term over the terms (each [K]); details keep every term and the score."""
+        scores = sum(float(weights.get(name, 1.0)) * value.float() for name, value in terms.items())
+        details = [{name: round(float(value[k]), 6) for name, value in terms.items()} for k in range(len(scores))]
+        for k, detail in enumerate(details):
+            detail["score"] = round(float(scores[k]), 6)
+        return Ranking(scores, details)
+
+
 class Reranker(ABC):
-    """Scores candidate videos [K, T, 3, H, W] in [-1, 1] for an instruction; higher is better."""
+    """Scores K candidates; `max_candidates` caps K (1 for `none`: test-time scaling off)."""
+
+    max_candidates: int | None = None
 
     @abstractmethod
-    def score(self, videos: Tensor, instruction: str) -> Tensor:
-        """K scores, one per candidate video."""
+    def rank(self, candidates: Candidates) -> Ranking:
+        """K scores and per-candidate details."""
 
-    def select(self, videos: Tensor, instruction: str) -> int:
+    def select(self, candidates: Candidates) -> int:
         """The index of the candidate to keep."""
-        return best_index(self.score(videos, instruction))
+        return self.rank(candidates).best
+
+
+def check_weights(weights: Mapping[str, float], known: tuple[str, ...], name: str) -> dict[str, float]:
+    """A reranker's term weights, refusing unknown term names."""
+    unknown = sorted(set(weights) - set(known))
+    if unknown:
+        raise ConfigError(f"reranker '{name}' has no terms {unknown}; its terms are: {', '.join(known)}")
+    return {term: float(weights.get(term, 1.0)) for term in known}

@@ -18,7 +18,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from vidar.errors import ConfigError
-from vidar.policy import EpisodeContext, Policy, check_chunk
+from vidar.policies.base import EpisodeContext, Policy, check_chunk
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +64,7 @@ def evaluate_policy(
     ends an episode as soon as the top reward stage is reached.
     """
     from vidar.sim.env import MAX_REWARD, TASKS, AlohaSim
+    from vidar.video.io import write_mp4
 
     check_task_split(task, split)
     if int(episodes) < 1:
@@ -86,11 +87,14 @@ def evaluate_policy(
             context = EpisodeContext(task, episode_seed, split, instruction)
             row = run_episode(env, policy, context, instruction, max_steps=int(max_steps), record=record,
                               video_stride=int(video_stride), stop_on_success=stop_on_success, source=name)
-            frames, imagined = row.pop("frames"), row.pop("imagined")
+            frames, imagined, extra = row.pop("frames"), row.pop("imagined"), row.pop("extra_videos")
             if record and frames:
                 video = out / "videos" / f"episode_{k:03d}_seed{episode_seed}.mp4"
                 row["video"] = str(write_rollout_video(video, frames, imagined, video_view,
                                                        fps=env_fps() / int(video_stride)))
+                for extra_name, (extra_frames, extra_fps) in extra.items():
+                    path = out / "videos" / f"episode_{k:03d}_seed{episode_seed}_{extra_name}.mp4"
+                    row.setdefault("extra_videos", {})[extra_name] = str(write_mp4(path, extra_frames, extra_fps))
             rows.append(row)
             bar.set_postfix(success=f"{sum(r['success'] for r in rows)}/{k + 1}")
     finally:
@@ -164,10 +168,12 @@ def run_episode(
             if (stop_on_success and env.success) or steps >= max_steps:
                 done = True
                 break
-    imagined = None
-    hook = getattr(policy, "imagined_frames", None)
-    if record and callable(hook):
-        imagined = hook()
+    imagined, extra = None, {}
+    if record and callable(getattr(policy, "imagined_frames", None)):
+        imagined = policy.imagined_frames()
+    if record and callable(getattr(policy, "extra_videos", None)):
+        extra = policy.extra_videos()
+    info = policy.episode_info() if callable(getattr(policy, "episode_info", None)) else None
     return {
         "seed": context.seed,
         "max_reward": int(env.max_reward_reached),
@@ -175,8 +181,10 @@ def run_episode(
         "steps": steps,
         "clipped_steps": int(env.clipped_steps),
         "wall_time_s": round(time.perf_counter() - start, 3),
+        **({"policy": info} if info else {}),
         "frames": frames,
         "imagined": imagined,
+        "extra_videos": extra,
     }
 
 

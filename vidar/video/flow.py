@@ -32,6 +32,13 @@ def _broadcast(t: Tensor, like: Tensor) -> Tensor:
     raise ValueError(f"times of shape {tuple(t.shape)} do not fit samples of shape {tuple(like.shape)}")
 
 
+def conditioned_times(t: Tensor, latent_frames: int, condition_frames: int) -> Tensor:
+    """Per-frame times [B, T']: t on generated frames, 1 (clean data) on the first `condition_frames`."""
+    times = t[:, None].expand(-1, latent_frames).clone()
+    times[:, :condition_frames] = 1.0
+    return times
+
+
 def interpolate(noise: Tensor, data: Tensor, t: Tensor) -> Tensor:
     """x_t = t x_1 + (1 - t) x_0."""
     t = _broadcast(t, data).to(data.dtype)
@@ -127,6 +134,48 @@ def euler_sample(
         if clamp is not None:
             x = clamp(x, grid[i + 1].expand(x.shape[0]))
     return x
+
+
+def unipc_sample(
+    velocity_fn: Velocity,
+    noise: Tensor,
+    steps: int = 20,
+    shift: float = 1.0,
+    clamp: Callable[[Tensor, Tensor], Tensor] | None = None,
+    order: int = 2,
+) -> Tensor:
+    """Integrate from noise to data with diffusers' UniPCMultistepScheduler (the sampler of Wan and the authors).
+
+    The scheduler runs in diffusers' convention on this module's time grid (`time_grid(steps, shift)`,
+    given to it as sigma = 1 - t, so the shift is applied once): each of its steps asks our velocity at
+    t = 1 - sigma and receives it as diffusers' flow prediction, noise - data.
+    """
+    from diffusers import UniPCMultistepScheduler
+
+    grid = time_grid(steps, shift, device="cpu")
+    scheduler = UniPCMultistepScheduler(prediction_type="flow_prediction", use_flow_sigmas=True, flow_shift=1.0,
+                                        solver_order=order, final_sigmas_type="zero")
+    scheduler.set_timesteps(sigmas=to_diffusers_sigma(grid[:-1]).numpy(), device=noise.device)
+    x = noise if clamp is None else clamp(noise, grid[0].expand(noise.shape[0]).to(noise.device))
+    for i, timestep in enumerate(scheduler.timesteps):
+        t = from_diffusers_sigma(scheduler.sigmas[i]).to(noise.device, torch.float32).expand(x.shape[0])
+        prediction = to_diffusers_velocity(velocity_fn(x, t))
+        x = scheduler.step(prediction.to(x.dtype), timestep, x).prev_sample
+        if clamp is not None:
+            t_next = from_diffusers_sigma(scheduler.sigmas[i + 1]).to(noise.device, torch.float32)
+            x = clamp(x, t_next.expand(x.shape[0]))
+    return x
+
+
+SAMPLERS: dict[str, Callable[..., Tensor]] = {"euler": euler_sample, "unipc": unipc_sample}
+"""Sampler name (config `video.sampler`) -> integrator with euler_sample's signature."""
+
+
+def sampler(name: str) -> Callable[..., Tensor]:
+    """The integrator called `name`; an unknown name lists the choices."""
+    if name not in SAMPLERS:
+        raise ConfigError(f"unknown sampler '{name}'; choose one of: {', '.join(SAMPLERS)}")
+    return SAMPLERS[name]
 
 
 def classifier_free_guidance(conditional: Tensor, unconditional: Tensor, scale: float) -> Tensor:

@@ -16,6 +16,7 @@ from vidar.training.checks import require_finite_loss
 from vidar.training.schedules import warmup_constant
 from vidar.video import flow
 from vidar.video.cache import EncodingCache
+from vidar.video.pipeline import VideoPipeline
 from vidar.video.io import to_uint8_frames, write_mp4, write_strip
 
 log = logging.getLogger(__name__)
@@ -44,12 +45,14 @@ class VideoDiffusionModule(L.LightningModule):
         guidance_scale: float = 5.0,
         sample_steps: int = 20,
         sample_shift: float = 5.0,
+        sampler: str = "euler",
         fps: float = 8.0,
         val_samples: int = 1,
         sample_dir: str | None = None,
         encoding_cache: EncodingCache | None = None,
     ):
         super().__init__()
+        flow.sampler(sampler)  # an unknown name fails here, not at the first validation
         self.save_hyperparameters(ignore=["backbone", "encoding_cache"])
         self.backbone = backbone
         self.encoding_cache = encoding_cache
@@ -58,9 +61,7 @@ class VideoDiffusionModule(L.LightningModule):
 
     def frame_times(self, t: Tensor, latent_frames: int) -> Tensor:
         """Per-frame times [B, T']: t for generated frames, 1 (clean) for the conditioning frames."""
-        times = t[:, None].expand(-1, latent_frames).clone()
-        times[:, : self.backbone.condition_latent_frames] = 1.0
-        return times
+        return flow.conditioned_times(t, latent_frames, self.backbone.condition_latent_frames)
 
     def generated_mask(self, latents: Tensor) -> Tensor:
         """True on latent frames that are generated (and so in the loss), False on conditioning frames."""
@@ -136,55 +137,22 @@ class VideoDiffusionModule(L.LightningModule):
 
     # --- sampling ------------------------------------------------------------------------------
 
-    @torch.no_grad()
-    def generate(
-        self,
-        first_frames: Tensor,
-        prompts: Sequence[str],
-        num_frames: int,
-        seeds: Sequence[int] = (0,),
-        steps: int | None = None,
-        guidance_scale: float | None = None,
-        shift: float | None = None,
-    ) -> Tensor:
-        """Imagine videos from first frames [B, 3, H, W]: K = len(seeds) candidates per prompt, one batch.
-
-        Returns [B, K, num_frames, 3, H, W] in [-1, 1]; candidate k of every prompt uses seeds[k].
-        """
+    def pipeline(self, steps: int | None = None, guidance_scale: float | None = None, shift: float | None = None,
+                 sampler: str | None = None, max_batch: int | None = None, precision: str = "auto") -> VideoPipeline:
+        """The sampling pipeline over this module's backbone; unset settings are the module's sampling hparams."""
         hp = self.hparams
-        steps = hp.sample_steps if steps is None else steps
-        scale = hp.guidance_scale if guidance_scale is None else guidance_scale
-        shift = hp.sample_shift if shift is None else shift
-        backbone, k, b = self.backbone, len(seeds), first_frames.shape[0]
+        return VideoPipeline(
+            self.backbone, steps=hp.sample_steps if steps is None else steps,
+            guidance_scale=hp.guidance_scale if guidance_scale is None else guidance_scale,
+            shift=hp.sample_shift if shift is None else shift, sampler=sampler or hp.sampler,
+            max_batch=max_batch, precision=precision, encode_text=self.encode_text,
+        )
 
-        condition = backbone.encode(first_frames[:, None])  # [B, C, 1?, h, w]
-        n_cond = backbone.condition_latent_frames
-        condition = condition[:, :, :n_cond].repeat_interleave(k, 0)
-        shape = (condition.shape[1], backbone.latent_frames(num_frames), *condition.shape[3:])
-        noise = flow.seeded_noise(shape, list(seeds) * b, device=first_frames.device, dtype=condition.dtype)
-
-        text = self.encode_text(prompts).repeat_interleave(k)
-        guided = scale != 1.0
-        if guided:
-            text = TextCondition.cat(text, self.encode_text([""] * (b * k)))
-
-        def velocity(x: Tensor, t: Tensor) -> Tensor:
-            times = self.frame_times(t, x.shape[2])
-            if not guided:
-                return backbone.velocity(x, times, text)
-            v = backbone.velocity(torch.cat([x, x]), torch.cat([times, times]), text)
-            conditional, unconditional = v.chunk(2)
-            return flow.classifier_free_guidance(conditional, unconditional, scale)
-
-        def keep_condition(x: Tensor, t: Tensor) -> Tensor:
-            x = x.clone()
-            x[:, :, :n_cond] = condition
-            return x
-
-        latents = flow.euler_sample(velocity, noise, steps=steps, shift=shift, clamp=keep_condition)
-        height, width = first_frames.shape[-2:]  # a backbone may pad clips to its VAE's grid
-        video = backbone.decode(latents).clamp(-1, 1)[:, :num_frames, :, :height, :width]
-        return video.reshape(b, k, *video.shape[1:])
+    @torch.no_grad()
+    def generate(self, first_frames: Tensor, prompts: Sequence[str], num_frames: int, seeds: Sequence[int] = (0,),
+                 steps: int | None = None, guidance_scale: float | None = None, shift: float | None = None) -> Tensor:
+        """Imagine videos [B, K, num_frames, 3, H, W] from first frames [B, 3, H, W] with this module's pipeline."""
+        return self.pipeline(steps, guidance_scale, shift)(first_frames, prompts, num_frames, seeds)
 
     def write_samples(self, batch: dict[str, Any]) -> list[Path]:
         """Imagine the first `val_samples` clips of a batch; save mp4 (real | imagined) and a PNG strip."""

@@ -1,0 +1,116 @@
+"""Rerankers: the contract, the builder, and each built-in on crafted videos whose right answer is known."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from vidar import builders
+from vidar.data.embodiment import ALOHA
+from vidar.errors import ConfigError
+from vidar.rerank import Candidates, Ranking, best_index
+from vidar.rerank.action import ActionReranker
+from vidar.rerank.heuristic import HeuristicReranker
+
+T, H, W = 8, 36, 32  # 36x32 fits ALOHA's unified layout: top 24x32, wrists 12x16 each
+
+
+SPEEDS = (0, 1, 2, 3, 3, 2, 1, 0)  # pixels per frame: the arm speeds up and slows down
+
+
+def moving_square(t: int = T, offset: int = 0, scale: int = 1) -> torch.Tensor:
+    """A grey scene with a white square sliding right in the top view; the wrist views change as fast as it moves."""
+    video = torch.full((t, 3, H, W), -0.5)
+    x, light = 2 + offset, -0.5
+    for i in range(t):
+        x += scale * SPEEDS[i]
+        light += 0.05 * scale * SPEEDS[i]  # both wrist cameras change with the arm's motion
+        video[i, :, 6:14, x:x + 8] = 1.0
+        video[i, :, 24:, :] = light
+    return video
+
+
+def candidates(*videos: torch.Tensor, decode=None) -> Candidates:
+    stacked = torch.stack(videos)
+    return Candidates(stacked, stacked[0, 0].clone(), "move the square", fps=10.0, embodiment=ALOHA, decode=decode)
+
+
+def test_ties_go_to_the_lowest_index_and_rankings_keep_their_terms():
+    assert best_index(torch.tensor([0.5, 2.0, 2.0])) == 1
+    ranking = Ranking.from_terms({"a": torch.tensor([1.0, 2.0]), "b": torch.tensor([0.0, -3.0])}, {"a": 1.0, "b": 0.5})
+    assert torch.allclose(ranking.scores, torch.tensor([1.0, 0.5])) and ranking.best == 0
+    assert ranking.details[1] == {"a": 2.0, "b": -3.0, "score": 0.5}
+
+
+def test_builder_makes_every_shipped_reranker_from_its_config(compose_config):
+    for name, cls in (("heuristic", HeuristicReranker), ("action", ActionReranker)):
+        assert isinstance(builders.build_reranker(compose_config(f"reranker={name}").reranker), cls)
+    none = builders.build_reranker(compose_config("reranker=none").reranker)
+    assert none.max_candidates == 1
+    with pytest.raises(ConfigError, match="has no terms \\['colour'\\]"):
+        HeuristicReranker(weights={"colour": 1.0})
+
+
+def test_heuristic_rejects_a_block_that_appears_abruptly():
+    smooth = moving_square()
+    popping = smooth.clone()
+    popping[4:, :, 2:8, 20:28] = 1.0  # a colour block appears from nowhere at frame 4
+    ranking = HeuristicReranker().rank(candidates(popping, smooth, smooth))
+    assert ranking.best == 1  # the tie between 1 and 2 goes to the lowest index
+    assert ranking.details[0]["abrupt"] < ranking.details[1]["abrupt"]
+
+
+def test_heuristic_prefers_a_first_frame_that_agrees_with_the_observation():
+    good = moving_square()
+    jumped = moving_square(offset=10)
+    jumped[0] = good[0]  # the conditioning frame is the observation; the next one jumps elsewhere
+    ranking = HeuristicReranker().rank(candidates(jumped, good))
+    assert ranking.best == 1 and ranking.details[0]["first_frame"] < ranking.details[1]["first_frame"]
+
+
+def test_heuristic_prefers_views_that_move_together_and_smooth_motion():
+    good = moving_square()
+    still_wrists = good.clone()
+    still_wrists[:, :, 24:, :] = torch.randn(T, 3, 12, W) * 0.3  # wrist views flicker unrelated to the arm
+    ranking = HeuristicReranker(weights={"abrupt": 0, "first_frame": 0, "views": 1, "smooth": 0}).rank(
+        candidates(still_wrists, good))
+    assert ranking.best == 1
+    jerky = moving_square()
+    jerky[1::2] = moving_square(offset=4)[1::2]  # the square shakes back and forth along its way
+    ranking = HeuristicReranker(weights={"abrupt": 0, "first_frame": 0, "views": 0, "smooth": 1}).rank(
+        candidates(jerky, good))
+    assert ranking.best == 1
+
+
+def decode_from_brightness(video: torch.Tensor) -> torch.Tensor:
+    """A stand-in IDM: every joint follows the frame's mean brightness; the counter proves one decode per video."""
+    decode_from_brightness.calls += 1
+    level = video.mean(dim=(1, 2, 3))
+    return level[:, None].expand(-1, 14).clone()
+
+
+def test_action_reranker_prefers_a_smooth_trajectory_within_the_limits_and_decodes_once():
+    decode_from_brightness.calls = 0
+    ramp = torch.linspace(-0.5, 0.5, T)[:, None, None, None].expand(T, 3, H, W).clone()
+    zigzag = ramp.clone()
+    zigzag[1::2] += 0.4
+    beyond = ramp + 2.0  # decodes to grippers above 1 (open beyond their range)
+    cands = candidates(zigzag, beyond, ramp, decode=decode_from_brightness)
+    ranking = ActionReranker().rank(cands)
+    assert ranking.best == 2
+    assert ranking.details[0]["jerk"] < ranking.details[2]["jerk"] and ranking.details[1]["limits"] < 0
+    assert cands.actions().shape == (3, T, 14) and decode_from_brightness.calls == 3
+
+
+def test_action_reranker_without_an_idm_says_what_it_needs():
+    with pytest.raises(ConfigError, match="no inverse dynamics model"):
+        ActionReranker().rank(candidates(moving_square(), moving_square()))
+
+
+def test_aloha_limits_match_the_simulator():
+    from vidar.sim.env import AlohaSim
+
+    sim = AlohaSim("transfer_cube")
+    low, high = ALOHA.action_limits
+    assert torch.allclose(torch.tensor(low), torch.tensor(sim.action_low, dtype=torch.float32), atol=1e-4)
+    assert torch.allclose(torch.tensor(high), torch.tensor(sim.action_high, dtype=torch.float32), atol=1e-4)

@@ -1,0 +1,134 @@
+"""The policy protocol: what the simulator evaluation (and `vidar serve`) asks of every policy.
+
+A policy is reset at the start of every episode with an `EpisodeContext` and then asked, again and
+again, for a chunk of actions: `act(observation, instruction)` returns float [n, 14] absolute joint
+positions (ALOHA layout, grippers 0 closed .. 1 open) that the evaluator executes open-loop, one
+per 50 Hz simulator step, before it calls `act` again with the observation reached. An empty chunk
+ends the episode. A policy whose actions come from imagined video (pi = I o G) may also define
+`imagined_frames()`; the evaluator then writes its imagined frames beside the executed ones.
+
+Optional hooks: `episode_info()` (a dict the evaluator stores with the episode's results, e.g. the
+chosen candidate and timings of every chunk) and `extra_videos()` ({name: uint8 [T, H, W, 3]}, written
+beside the rollout video, e.g. the first chunk's K candidates).
+
+Policies are plugins like backbones and rerankers: a factory registered under the entry-point group
+`vidar.policies` takes the policy's Hydra node (`conf/policy/<name>.yaml`) and returns a `Policy`. The
+built-ins (`scripted`, `replay`, `vidar`) register exactly so; a node's `name` may also be
+`package.module:function`, a factory of another package.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+
+from vidar import registry
+from vidar.errors import ConfigError, DataError
+
+if TYPE_CHECKING:  # the simulator imports MuJoCo; keep `import vidar.policies` light
+    from vidar.sim.env import Observation
+
+log = logging.getLogger(__name__)
+
+ACTION_DIM = 14
+
+
+@dataclass(frozen=True)
+class EpisodeContext:
+    """What a policy is told at the start of an episode."""
+
+    task: str
+    seed: int
+    split: str = "clean"
+    instruction: str = ""
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """Anything with `reset` and `act`; optionally `imagined_frames` (see the module docstring)."""
+
+    def reset(self, context: EpisodeContext) -> None:
+        """Start a new episode (scene seed, split, task and instruction in `context`)."""
+
+    def act(self, observation: Observation, instruction: str) -> np.ndarray:
+        """The next chunk of absolute joint actions, float [n, 14], executed open-loop; n = 0 ends the episode."""
+
+
+PolicyFactory = Callable[[DictConfig], Policy]
+
+
+class ChunkedPlan:
+    """A precomputed open-loop plan [T, 14] handed out `chunk` rows at a time (the rest when chunk is None)."""
+
+    def __init__(self, chunk: int | None = None) -> None:
+        if chunk is not None and int(chunk) < 1:
+            raise ConfigError(f"policy.chunk must be a positive number of steps or null, got {chunk}")
+        self.chunk = None if chunk is None else int(chunk)
+        self.plan = np.zeros((0, ACTION_DIM), dtype=np.float32)
+        self.cursor = 0
+
+    def start(self, plan: np.ndarray) -> None:
+        """Begin handing out `plan` from its first row."""
+        self.plan = np.asarray(plan, dtype=np.float32)
+        self.cursor = 0
+
+    def next_chunk(self) -> np.ndarray:
+        """The next rows of the plan; after its end, its last row held (the arm stays where it is)."""
+        if len(self.plan) == 0:
+            raise ConfigError("the policy was asked to act before reset(); call reset(EpisodeContext(...)) first")
+        n = self.chunk or max(len(self.plan) - self.cursor, 1)
+        rows = self.plan[self.cursor:self.cursor + n]
+        if len(rows) < n:
+            rows = np.concatenate([rows, np.repeat(self.plan[-1:], n - len(rows), axis=0)])
+        self.cursor += n
+        return rows
+
+
+def build_policy(node: DictConfig | dict | str) -> Policy:
+    """The policy that `node` names (`name`, plus the factory's own keys); a bare string is a name."""
+    if isinstance(node, str):
+        node = {"name": node}
+    if not OmegaConf.is_config(node):
+        node = OmegaConf.create(node)
+    name = node.get("name")
+    if name is None:
+        raise ConfigError(f"the policy config has no `name`; choose one of: {', '.join(registry.list_names('policy'))}")
+    name = str(name)
+    factory = _import_factory(name) if ":" in name else registry.load("policy", name)
+    policy = factory(node)
+    if not isinstance(policy, Policy):
+        raise ConfigError(f"policy '{name}' built a {type(policy).__name__}, which has no reset()/act()")
+    return policy
+
+
+def _import_factory(path: str) -> PolicyFactory:
+    module_name, _, attr = path.partition(":")
+    try:
+        return getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(f"policy '{path}': cannot import the factory ({type(exc).__name__}: {exc})") from exc
+
+
+def check_chunk(chunk: Any, source: str = "policy") -> np.ndarray:
+    """A policy's chunk as float64 [n, 14]; anything else is a DataError naming the policy."""
+    try:
+        array = np.asarray(chunk, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise DataError(f"{source}.act() returned {type(chunk).__name__}, not an array of actions: {exc}") from exc
+    if array.size == 0:
+        return np.zeros((0, ACTION_DIM))
+    if array.ndim == 1 and array.shape[0] == ACTION_DIM:
+        array = array[None]
+    if array.ndim != 2 or array.shape[1] != ACTION_DIM:
+        raise DataError(f"{source}.act() must return actions [n, {ACTION_DIM}], got shape {array.shape}")
+    if not np.isfinite(array).all():
+        raise DataError(f"{source}.act() returned NaN or inf actions (rows "
+                        f"{json.dumps(np.nonzero(~np.isfinite(array).all(1))[0][:5].tolist())})")
+    return array

@@ -1,0 +1,65 @@
+"""Frames -> IDM -> actions at the right times: one home for the replay and the vidar policies.
+
+Every frame of a clip sits at a known time (`vidar.data.clips.clip_frame_times`, the grid training clips
+are sampled on); the IDM reads one action per frame, and the actions are interpolated linearly to the
+simulator's control rate for any ratio of the two rates, integer or not.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from vidar.errors import ConfigError
+
+CONTROL_FPS = 50.0
+"""The ALOHA simulator's (and robot's) control rate."""
+
+
+def to_control_rate(actions: np.ndarray, times: np.ndarray, rate: float = CONTROL_FPS) -> np.ndarray:
+    """Actions [T, A] at `times` (seconds, increasing, from 0) -> one per control step [floor(times[-1] rate) + 1, A].
+
+    Step n runs at n / rate seconds; its action is interpolated linearly between the frames around it.
+    """
+    actions = np.asarray(actions, dtype=np.float32)
+    times = np.asarray(times, dtype=np.float64)
+    if actions.ndim != 2 or len(actions) != len(times):
+        raise ConfigError(f"need one time per action: actions {actions.shape}, times {times.shape}")
+    if len(actions) == 1:
+        return actions.copy()
+    if np.any(np.diff(times) <= 0):
+        raise ConfigError(f"frame times must increase, got {times.tolist()}")
+    steps = np.arange(int(np.floor((times[-1] - times[0]) * rate + 1e-6)) + 1) / rate + times[0]
+    return np.stack([np.interp(steps, times, actions[:, j]) for j in range(actions.shape[1])], axis=1).astype(np.float32)
+
+
+def steps_of(frames: int, fps: float, rate: float = CONTROL_FPS) -> int:
+    """Control steps spanned by `frames` frame intervals at `fps` (e.g. 8 frames at 10 fps: 40 steps)."""
+    return int(round(frames * rate / fps))
+
+
+class FrameDecoder:
+    """Aggregated frames (uint8 [T, H, W, 3] or float [T, 3, H, W] in [-1, 1]) -> real-unit actions [T, A]."""
+
+    def __init__(self, model: torch.nn.Module, batch_size: int = 64, precision: str = "32") -> None:
+        from vidar.idm.base import PRECISIONS
+
+        if precision not in PRECISIONS:
+            raise ConfigError(f"IDM precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+        self.model, self.batch_size, self.precision = model, int(batch_size), precision
+
+    @property
+    def device(self) -> torch.device:
+        parameter = next(self.model.parameters(), None)
+        return parameter.device if parameter is not None else torch.device("cpu")
+
+    @torch.no_grad()
+    def __call__(self, frames: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """float32 actions [T, A] on the CPU."""
+        if isinstance(frames, np.ndarray):
+            x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float().div_(127.5).sub_(1.0)
+        else:
+            x = frames.float()
+        out = [self.model.predict(x[i:i + self.batch_size].to(self.device), self.precision).cpu()
+               for i in range(0, len(x), self.batch_size)]
+        return torch.cat(out).float()

@@ -1,0 +1,35 @@
+"""`scripted`: ACT's scripted expert for the episode's task and seed (vidar.sim.experts), executed open-loop."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+from omegaconf import DictConfig
+
+from vidar.policies.base import ChunkedPlan, EpisodeContext, Policy
+
+if TYPE_CHECKING:
+    from vidar.sim.env import Observation
+
+
+class ScriptedPolicy:
+    """The expert's joint trajectory for this scene, `chunk` steps per act()."""
+
+    def __init__(self, chunk: int | None = 100) -> None:
+        self._plan = ChunkedPlan(chunk)
+
+    def reset(self, context: EpisodeContext) -> None:
+        """Plan the expert's joint trajectory for this scene."""
+        from vidar.sim.experts import expert_joint_trajectory
+
+        self._plan.start(expert_joint_trajectory(context.task, context.seed))
+
+    def act(self, observation: Observation, instruction: str) -> np.ndarray:
+        """The next `chunk` steps of the expert's trajectory."""
+        return self._plan.next_chunk()
+
+
+def build(node: DictConfig) -> Policy:
+    """policy=scripted."""
+    return ScriptedPolicy(chunk=node.get("chunk", 100))

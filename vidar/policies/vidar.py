@@ -1,0 +1,224 @@
+"""`vidar`: the method itself, pi = I o G with test-time scaling.
+
+From the latest observation (three views -> one unified frame) and the instruction, G imagines K
+candidate futures in one batched call, the reranker keeps one, the IDM reads an action from each of its
+frames, and the actions, interpolated from the clip rate to 50 Hz, are executed. Two modes:
+- `open_loop`: the whole imagined video is executed before the next plan (the paper's real robot);
+- `receding_horizon`: only the first `replan_every` frames are executed, then G plans again from the
+  observation reached (the authors' simulator client).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig
+
+from vidar.data.clips import clip_frame_times
+from vidar.data.embodiment import get_embodiment
+from vidar.data.observation import aggregate, build_prompt, layout
+from vidar.errors import ConfigError
+from vidar.policies.base import EpisodeContext, Policy
+from vidar.policies.frames import CONTROL_FPS, FrameDecoder, steps_of, to_control_rate
+from vidar.rerank.base import Candidates, Reranker
+
+if TYPE_CHECKING:
+    from vidar.sim.env import Observation
+    from vidar.video.pipeline import VideoPipeline
+
+log = logging.getLogger(__name__)
+
+MODES = ("open_loop", "receding_horizon")
+
+
+@dataclass
+class Plan:
+    """One planning round: the chosen video and its actions at 50 Hz, and what it cost."""
+
+    videos: torch.Tensor       # [K, T, 3, H, W] in [-1, 1]
+    chosen: int
+    scores: list[float]
+    details: list[dict[str, float]]
+    actions: np.ndarray        # [steps, 14] at 50 Hz from the observation on
+    timing: dict[str, float]   # generation / rerank / decode / total seconds
+
+
+class VidarPolicy:
+    """pi = I o G: plan K imagined futures, keep the reranker's pick, execute its decoded actions."""
+
+    def __init__(
+        self,
+        pipeline: VideoPipeline,
+        decoder: FrameDecoder,
+        reranker: Reranker | None,
+        height: int,
+        width: int,
+        num_frames: int,
+        fps: float,
+        candidates: int = 4,
+        mode: str = "receding_horizon",
+        replan_every: int | None = None,
+        seed: int = 0,
+        embodiment: str = "aloha",
+    ) -> None:
+        if mode not in MODES:
+            raise ConfigError(f"policy.mode must be one of {', '.join(MODES)}, got {mode!r}")
+        if int(num_frames) < 2:
+            raise ConfigError(f"policy.num_frames must be at least 2 (the observation and one future frame), got {num_frames}")
+        if int(candidates) < 1:
+            raise ConfigError(f"policy.candidates (K) must be a positive integer, got {candidates}")
+        self.pipeline, self.decoder, self.reranker = pipeline, decoder, reranker
+        self.spec = get_embodiment(embodiment)
+        self.height, self.width = int(height), int(width)
+        layout(self.spec, self.height, self.width)
+        self.num_frames, self.fps = int(num_frames), float(fps)
+        limit = None if reranker is None else reranker.max_candidates
+        self.candidates = min(int(candidates), limit) if limit else int(candidates)
+        if reranker is None:
+            self.candidates = 1
+        self.mode = mode
+        execute = self.num_frames - 1 if mode == "open_loop" else int(replan_every or max(1, (self.num_frames - 1) // 2))
+        if not 1 <= execute <= self.num_frames - 1:
+            raise ConfigError(f"policy.replan_every must be between 1 and num_frames - 1 = {self.num_frames - 1} "
+                              f"frames, got {replan_every}")
+        self.execute_frames = execute
+        self.execute_steps = steps_of(execute, self.fps)
+        self.seed = int(seed)
+        self.reset(EpisodeContext("", 0))
+
+    # --- the policy protocol -------------------------------------------------------------------
+
+    def reset(self, context: EpisodeContext) -> None:
+        """A new episode: seeds derive from the scene seed, so an episode's candidates are reproducible."""
+        self.context = context
+        self.chunks: list[dict[str, Any]] = []
+        self._imagined: list[np.ndarray] = []
+        self._first_candidates: np.ndarray | None = None
+
+    def act(self, observation: Observation, instruction: str) -> np.ndarray:
+        """Plan from this observation and return the steps to execute before the next plan."""
+        plan = self.plan(observation.images, instruction)
+        chunk = plan.actions[: self.execute_steps]
+        index = len(self.chunks)
+        self.chunks.append({"chunk": index, "chosen": plan.chosen, "scores": plan.scores, "details": plan.details,
+                            "steps": len(chunk), **{f"{k}_s": round(v, 4) for k, v in plan.timing.items()}})
+        frames = to_uint8(plan.videos[plan.chosen])
+        step_frames = np.minimum(np.round(np.arange(len(chunk)) * self.fps / CONTROL_FPS).astype(int), len(frames) - 1)
+        self._imagined.extend(frames[step_frames])
+        if index == 0:
+            self._first_candidates = np.stack([to_uint8(video) for video in plan.videos])
+        return chunk
+
+    def imagined_frames(self) -> np.ndarray:
+        """The chosen imagined frame of every executed step (uint8 [steps, H, W, 3])."""
+        if not self._imagined:
+            return np.zeros((0, self.height, self.width, 3), dtype=np.uint8)
+        return np.stack(self._imagined)
+
+    def episode_info(self) -> dict[str, Any]:
+        """Per chunk: the chosen candidate, every candidate's score and its terms, and the planning times."""
+        return {"candidates": self.candidates, "mode": self.mode, "execute_frames": self.execute_frames,
+                "chunks": self.chunks}
+
+    def extra_videos(self) -> dict[str, tuple[np.ndarray, float]]:
+        """The first chunk's K candidates side by side, at the clip rate."""
+        if self._first_candidates is None:
+            return {}
+        k, t, h, w, c = self._first_candidates.shape
+        tiled = self._first_candidates.transpose(1, 2, 0, 3, 4).reshape(t, h, k * w, c)
+        return {"candidates": (tiled, self.fps)}
+
+    # --- planning ------------------------------------------------------------------------------
+
+    def observe(self, images: dict[str, np.ndarray]) -> torch.Tensor:
+        """Camera images {name: uint8 [H, W, 3]} -> the unified frame [3, height, width] in [-1, 1]."""
+        frame = aggregate(images, self.spec, self.height, self.width)
+        return torch.from_numpy(frame).permute(2, 0, 1).float().div(127.5).sub(1.0)
+
+    @torch.no_grad()
+    def plan(self, images: dict[str, np.ndarray], instruction: str) -> Plan:
+        """K candidates from the unified frame of `images`, the reranker's pick, its actions at 50 Hz."""
+        observation = self.observe(images)
+        device = _device(self.pipeline.backbone)
+        seeds = [self.seed + 1000 * self.context.seed + self.candidates * len(self.chunks) + k
+                 for k in range(self.candidates)]
+        start = time.perf_counter()
+        videos = self.pipeline(observation[None].to(device), [build_prompt(self.spec, instruction)],
+                               self.num_frames, seeds)[0].float().cpu()
+        generated = time.perf_counter()
+        candidates = Candidates(videos, observation, instruction, self.fps, self.spec, decode=self.decoder)
+        if self.candidates > 1 and self.reranker is not None:
+            ranking = self.reranker.rank(candidates)
+            chosen, scores, details = ranking.best, [round(float(s), 6) for s in ranking.scores], ranking.details
+        else:
+            chosen, scores, details = 0, [0.0], [{}]
+        reranked = time.perf_counter()
+        actions = candidates.actions()[chosen] if candidates._actions is not None else self.decoder(videos[chosen])
+        plan = to_control_rate(actions.numpy(), clip_frame_times(self.num_frames, self.fps))
+        done = time.perf_counter()
+        timing = {"generation": generated - start, "rerank": reranked - generated, "decode": done - reranked,
+                  "total": done - start}
+        return Plan(videos, chosen, scores, details, plan, timing)
+
+
+def to_uint8(video: torch.Tensor) -> np.ndarray:
+    """[T, 3, H, W] in [-1, 1] -> uint8 [T, H, W, 3]."""
+    return ((video.clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()
+
+
+def _device(module: torch.nn.Module) -> torch.device:
+    parameter = next(module.parameters(), None)
+    return parameter.device if parameter is not None else torch.device("cpu")
+
+
+def build_reranker(node: DictConfig | None) -> Reranker | None:
+    """The reranker a policy node names (`reranker.name`; `none` or null: no test-time scaling)."""
+    from vidar import builders
+
+    if node is None or node.get("name") in (None, "none"):
+        return None
+    return builders.build_reranker(node)
+
+
+def from_parts(module, idm: torch.nn.Module, data: DictConfig, node: DictConfig | dict) -> VidarPolicy:
+    """A VidarPolicy over a live video module and IDM (the training callback), or ones loaded from runs.
+
+    `data` is the video run's data node (clip rate, frame size, embodiment); `node` the policy settings.
+    """
+    node = DictConfig(node) if not isinstance(node, DictConfig) else node
+    pipeline = module.pipeline(steps=node.get("steps"), guidance_scale=node.get("guidance_scale"),
+                               shift=node.get("shift"), sampler=node.get("sampler"),
+                               max_batch=node.get("max_batch"), precision=str(node.get("precision") or "auto"))
+    decoder = FrameDecoder(idm, precision=str(node.get("idm_precision") or "32"))
+    return VidarPolicy(
+        pipeline, decoder, build_reranker(node.get("reranker")),
+        height=node.get("height") or data.height, width=node.get("width") or data.width,
+        num_frames=node.get("num_frames") or data.num_frames, fps=data.fps,
+        candidates=node.get("candidates", 4), mode=str(node.get("mode", "receding_horizon")),
+        replan_every=node.get("replan_every"), seed=node.get("seed", 0), embodiment=data.embodiment,
+    )
+
+
+def build(node: DictConfig) -> Policy:
+    """policy=vidar policy.run=RUN [policy.idm_run=RUN2]: the run's video model and IDM (or another run's)."""
+    from vidar.runs import has_idm, load_idm, load_video
+
+    if not node.get("run"):
+        raise ConfigError("policy=vidar needs policy.run=RUN, a `python -m vidar train` run with a trained video "
+                          "model (video/<stage>/weights.safetensors); policy.idm_run=RUN2 takes the IDM of another run")
+    idm_run = node.get("idm_run") or node.run
+    if not has_idm(idm_run):
+        raise ConfigError(f"{Path(str(idm_run)) / 'idm'} holds no trained IDM; train one (python -m vidar train "
+                          f"target=idm hydra.run.dir={idm_run}) or name another run with policy.idm_run=RUN")
+    module, cfg = load_video(node.run, node.get("stage"), node.get("device"), pretrained=node.get("pretrained"))
+    idm, idm_cfg = load_idm(idm_run, node.get("device"))
+    if (idm_cfg.data.height, idm_cfg.data.width) != (cfg.data.height, cfg.data.width):
+        raise ConfigError(f"the IDM of {idm_run} reads {idm_cfg.data.height}x{idm_cfg.data.width} frames but the "
+                          f"video model of {node.run} imagines {cfg.data.height}x{cfg.data.width}; use runs of one size")
+    return from_parts(module, idm, cfg.data, node)

@@ -1,0 +1,140 @@
+"""A trained run, loaded back: its config, the weights of a video stage, its IDM, on a device.
+
+A run is the folder `python -m vidar train` writes (`config.yaml` from the start of training,
+`video/<stage>/weights.safetensors` and `idm/weights.safetensors` when a stage is done, and
+`checkpoints/last.ckpt` while it runs). `generate`, `eval` and the policies load runs through this
+module; it is library code, below the commands.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from vidar import builders
+from vidar.errors import ConfigError
+from vidar.stages import LAST, WEIGHTS, check_checkpoint, load_weights, read_run_config
+
+if TYPE_CHECKING:
+    from vidar.idm.base import InverseDynamics
+    from vidar.video.cache import EncodingCache
+    from vidar.video.module import VideoDiffusionModule
+
+log = logging.getLogger(__name__)
+
+
+def identity(node: DictConfig) -> dict[str, str]:
+    """What a set of weights belongs to: the plugin name and its params (see `stages.same_model`)."""
+    return {"name": str(node.name), "params": json.dumps(builders.plain(node.get("params")) or {}, sort_keys=True)}
+
+
+def resolve_device(name: str | torch.device | None) -> torch.device:
+    """`auto` (or null): cuda when available, else cpu."""
+    if name is None or str(name) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def video_module(cfg: DictConfig, backbone, stage: DictConfig | None = None,
+                 encoding_cache: EncodingCache | None = None) -> VideoDiffusionModule:
+    """The shared video LightningModule of a run: optimizer from the stage, else the backbone's optim node."""
+    from vidar.video.module import VideoDiffusionModule
+
+    optim, v, stage = cfg.backbone.get("optim") or {}, cfg.video, stage or {}
+
+    def pick(key: str, default: float):
+        return stage.get(key) if stage.get(key) is not None else optim.get(key, default)
+
+    return VideoDiffusionModule(
+        backbone, lr=pick("lr", 2e-5), warmup_steps=pick("warmup_steps", 200),
+        weight_decay=optim.get("weight_decay", 0.1),
+        timestep_sampler=v.timestep_sampler, timestep_shift=v.timestep_shift, logit_mean=v.logit_mean,
+        logit_std=v.logit_std, text_dropout=v.text_dropout, guidance_scale=v.guidance_scale,
+        sample_steps=v.sample_steps, sample_shift=v.sample_shift, fps=cfg.data.fps, val_samples=v.val_samples,
+        sampler=v.get("sampler", "euler"), encoding_cache=encoding_cache,
+    )
+
+
+def read_config(run: str | Path, option: str = "run", pretrained: str | None = None) -> DictConfig:
+    """A run's config; `pretrained` replaces `backbone.pretrained` (weights folders move between machines)."""
+    cfg = read_run_config(Path(str(run)).expanduser(), option)
+    if pretrained:
+        if "pretrained" not in cfg.backbone:
+            raise ConfigError(f"backbone={cfg.backbone.name} of {run} takes no `pretrained` folder")
+        OmegaConf.update(cfg, "backbone.pretrained", str(pretrained))
+    return cfg
+
+
+def video_stage_weights(run: Path, cfg: DictConfig, stage: str | None = None) -> Path:
+    """The weights of a video stage (the run's last stage by default): its safetensors when the stage is done,
+    else its latest Lightning checkpoint (a run still training can be evaluated)."""
+    stages = list((cfg.get("stage") or {}).keys())
+    name = stage or (stages[-1] if stages else None)
+    folder = run / "video" / str(name)
+    for candidate in (folder / WEIGHTS, folder / LAST):
+        if candidate.is_file():
+            return candidate
+    finished = [s for s in stages if (run / "video" / s / WEIGHTS).is_file() or (run / "video" / s / LAST).is_file()]
+    raise ConfigError(f"{folder} holds neither {WEIGHTS} nor {LAST}; video stages of {run} with weights: "
+                      f"{finished or 'none'} (train them: python -m vidar train target=video hydra.run.dir={run})")
+
+
+def load_into(module: torch.nn.Module, path: Path, node: DictConfig) -> None:
+    """Load stage weights (safetensors) or a Lightning checkpoint's state dict, checking what model they are."""
+    if path.suffix == ".safetensors":
+        load_weights(module, path, identity(node))
+        return
+    step = check_checkpoint(path, identity(node))
+    module.load_state_dict(torch.load(path, map_location="cpu", weights_only=True)["state_dict"], strict=True)
+    log.info("loaded %s, a stage still training (step %d)", path, step)
+
+
+def load_video(run: str | Path, stage: str | None = None, device: str | torch.device | None = "auto",
+               dtype: torch.dtype | None = None, pretrained: str | None = None,
+               ) -> tuple[VideoDiffusionModule, DictConfig]:
+    """The video model of a run (its LightningModule, in eval mode, on `device`) and the run's config."""
+    run = Path(str(run)).expanduser()
+    cfg = read_config(run, "run", pretrained)
+    weights = video_stage_weights(run, cfg, stage)
+    module = video_module(cfg, builders.build_backbone(cfg.backbone))
+    load_into(module, weights, cfg.backbone)
+    module.to(resolve_device(device))
+    if dtype is not None:
+        module.to(dtype)
+    return module.eval(), cfg
+
+
+def load_idm(run: str | Path, device: str | torch.device | None = "auto") -> tuple[InverseDynamics, DictConfig]:
+    """The trained IDM of a run (idm/weights.safetensors, else its latest checkpoint) and the run's config."""
+    from vidar.data.embodiment import get_embodiment
+    from vidar.idm.module import IDMModule
+
+    run = Path(str(run)).expanduser()
+    cfg = read_config(run, "policy.run")
+    folder = run / "idm"
+    weights = next((p for p in (folder / WEIGHTS, folder / LAST) if p.is_file()), None)
+    if weights is None:
+        raise ConfigError(f"{folder / WEIGHTS} does not exist; train the IDM first: python -m vidar train "
+                          f"target=idm hydra.run.dir={run}")
+    model = builders.build_idm(cfg.idm)
+    module = IDMModule(model, gripper_indices=get_embodiment(cfg.data.embodiment).gripper_indices)
+    load_into(module, weights, cfg.idm)
+    model.to(resolve_device(device)).eval()
+    return model, cfg
+
+
+def has_idm(run: str | Path) -> bool:
+    """Whether a run folder holds IDM weights (finished or in progress)."""
+    folder = Path(str(run)).expanduser() / "idm"
+    return (folder / WEIGHTS).is_file() or (folder / LAST).is_file()
+
+
+def describe(cfg: DictConfig) -> dict[str, Any]:
+    """The parts of a run's config a results file records."""
+    return {"backbone": str(cfg.backbone.name), "idm": str(cfg.idm.name), "fps": float(cfg.data.fps),
+            "num_frames": int(cfg.data.num_frames), "height": int(cfg.data.height), "width": int(cfg.data.width)}

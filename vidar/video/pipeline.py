@@ -1,0 +1,129 @@
+"""Sampling as a pipeline (diffusers' split of model, scheduler and pipeline): backbone + sampler + CFG + K seeds.
+
+Validation samples, `python -m vidar generate` and the Vidar policy all imagine videos through
+`VideoPipeline`: the first observation is encoded once per prompt, every candidate gets its own seeded
+noise, candidates are integrated together in batches of at most `max_batch` network rows (with
+classifier-free guidance a candidate takes two), and the latents are decoded one candidate at a time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+from torch import Tensor
+
+from vidar.backbones.base import Backbone, TextCondition
+from vidar.errors import ConfigError
+from vidar.video import flow
+
+PRECISIONS = ("auto", "32", "bf16")
+"""`auto`: bfloat16 autocast on a GPU, float32 on a CPU (where bf16 does not pay for small models)."""
+
+TextEncoder = Callable[[Sequence[str]], TextCondition]
+
+
+class VideoPipeline:
+    """Imagine K candidate futures per first observation in one call, in vidar's time convention.
+
+    `encode_text` defaults to the backbone's own (the LightningModule passes its cached one). Candidate k
+    of every prompt starts from the noise of seeds[k], so a candidate does not depend on K, on
+    `max_batch` or on the other prompts in the batch.
+    """
+
+    def __init__(
+        self,
+        backbone: Backbone,
+        steps: int = 20,
+        guidance_scale: float = 5.0,
+        shift: float = 5.0,
+        sampler: str = "euler",
+        max_batch: int | None = None,
+        precision: str = "auto",
+        encode_text: TextEncoder | None = None,
+    ) -> None:
+        if precision not in PRECISIONS:
+            raise ConfigError(f"sampling precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+        if max_batch is not None and int(max_batch) < 1:
+            raise ConfigError(f"max_batch must be a positive number of network rows or null, got {max_batch}")
+        self.backbone = backbone
+        self.steps, self.guidance_scale, self.shift = int(steps), float(guidance_scale), float(shift)
+        self.integrate = flow.sampler(sampler)
+        self.sampler = sampler
+        self.max_batch = None if max_batch is None else int(max_batch)
+        self.precision = precision
+        self.encode_text = encode_text or (lambda prompts: backbone.encode_text(list(prompts)))
+
+    @property
+    def guided(self) -> bool:
+        """Whether sampling runs the unconditional branch too (guidance scale other than 1)."""
+        return self.guidance_scale != 1.0
+
+    def candidates_per_batch(self, total: int) -> int:
+        """How many candidates integrate together: max_batch network rows, two per candidate with CFG."""
+        if self.max_batch is None:
+            return total
+        return max(1, self.max_batch // (2 if self.guided else 1))
+
+    def autocast(self, device: torch.device) -> torch.autocast:
+        """bfloat16 autocast where the precision asks for it (auto: on CUDA only)."""
+        bf16 = self.precision == "bf16" or (self.precision == "auto" and device.type == "cuda")
+        return torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16)
+
+    @torch.no_grad()
+    def __call__(self, first_frames: Tensor, prompts: Sequence[str], num_frames: int,
+                 seeds: Sequence[int] = (0,)) -> Tensor:
+        """Videos [B, K, num_frames, 3, H, W] in [-1, 1] from first frames [B, 3, H, W]; K = len(seeds)."""
+        if first_frames.dim() != 4 or first_frames.shape[1] != 3:
+            raise ConfigError(f"first frames must be [B, 3, H, W], got {tuple(first_frames.shape)}")
+        if len(prompts) != first_frames.shape[0]:
+            raise ConfigError(f"{len(prompts)} prompts for {first_frames.shape[0]} first frames; give one each")
+        if not seeds:
+            raise ConfigError("sampling needs at least one seed (one candidate)")
+        backbone, k, b = self.backbone, len(seeds), first_frames.shape[0]
+        device = first_frames.device
+        with self.autocast(device):
+            condition = backbone.encode(first_frames[:, None]).float()  # [B, C, T'?, h, w]
+            n_cond = backbone.condition_latent_frames
+            condition = condition[:, :, :n_cond].repeat_interleave(k, 0)
+            shape = (condition.shape[1], backbone.latent_frames(num_frames), *condition.shape[3:])
+            noise = flow.seeded_noise(shape, list(seeds) * b, device=device, dtype=torch.float32)
+            text = self.encode_text(list(prompts)).repeat_interleave(k)
+            empty = self.encode_text([""]) if self.guided else None
+            per_batch = self.candidates_per_batch(b * k)
+            latents = torch.cat([
+                self._integrate(noise[i:i + per_batch], condition[i:i + per_batch], _rows(text, i, per_batch), empty)
+                for i in range(0, b * k, per_batch)
+            ])
+            height, width = first_frames.shape[-2:]  # a backbone may pad clips to its VAE's grid
+            video = torch.cat([backbone.decode(latents[i:i + 1]).float() for i in range(len(latents))])
+        video = video.clamp(-1, 1)[:, :num_frames, :, :height, :width]
+        return video.reshape(b, k, *video.shape[1:])
+
+    def _integrate(self, noise: Tensor, condition: Tensor, text: TextCondition,
+                   empty: TextCondition | None) -> Tensor:
+        """Latents of one batch of candidates: the sampler from noise to data with CFG and the first frame kept."""
+        backbone, n_cond, scale = self.backbone, condition.shape[2], self.guidance_scale
+        if empty is not None:
+            text = TextCondition.cat(text, empty.repeat_interleave(len(noise)))
+
+        def velocity(x: Tensor, t: Tensor) -> Tensor:
+            times = flow.conditioned_times(t, x.shape[2], n_cond)
+            if empty is None:
+                return backbone.velocity(x, times, text).float()
+            v = backbone.velocity(torch.cat([x, x]), torch.cat([times, times]), text).float()
+            conditional, unconditional = v.chunk(2)
+            return flow.classifier_free_guidance(conditional, unconditional, scale)
+
+        def keep_condition(x: Tensor, t: Tensor) -> Tensor:
+            x = x.clone()
+            x[:, :, :n_cond] = condition
+            return x
+
+        return self.integrate(velocity, noise, steps=self.steps, shift=self.shift, clamp=keep_condition)
+
+
+def _rows(text: TextCondition, start: int, count: int) -> TextCondition:
+    """Rows start .. start+count of a text condition."""
+    pooled = None if text.pooled is None else text.pooled[start:start + count]
+    return TextCondition(text.tokens[start:start + count], text.mask[start:start + count], pooled)
