@@ -89,8 +89,8 @@ def test_generation_keeps_the_first_latent_frame_equal_to_the_observation(tiny):
     captured = {}
     decode = tiny.decode
 
-    def spy(latents):
-        captured["latents"] = latents
+    def spy(latents):  # the pipeline decodes one candidate at a time
+        captured.setdefault("latents", []).append(latents)
         return decode(latents)
 
     tiny.decode = spy
@@ -101,8 +101,8 @@ def test_generation_keeps_the_first_latent_frame_equal_to_the_observation(tiny):
     assert video.shape == (1, 2, FRAMES, 3, HEIGHT, WIDTH)
     observation = tiny.encode(first[:, None])[:, :, :1]
     for k in range(2):
-        torch.testing.assert_close(captured["latents"][k, :, :1], observation[0])
-    assert not torch.allclose(captured["latents"][0, :, 1:], captured["latents"][1, :, 1:])  # seeds differ
+        torch.testing.assert_close(captured["latents"][k][0, :, :1], observation[0])
+    assert not torch.allclose(captured["latents"][0][0, :, 1:], captured["latents"][1][0, :, 1:])  # seeds differ
 
 
 def test_i2v_13b_without_weights_says_what_folder_is_expected(tmp_path):

@@ -83,8 +83,8 @@ def test_generation_keeps_the_first_latent_frame_equal_to_the_observation(tiny):
     captured = {}
     decode = tiny.decode
 
-    def spy(latents):
-        captured["latents"] = latents
+    def spy(latents):  # the pipeline decodes one candidate at a time
+        captured.setdefault("latents", []).append(latents)
         return decode(latents)
 
     tiny.decode = spy
@@ -95,7 +95,7 @@ def test_generation_keeps_the_first_latent_frame_equal_to_the_observation(tiny):
     assert video.shape == (1, 2, FRAMES, 3, HEIGHT, WIDTH)
     observation = tiny.encode(first[:, None])[:, :, :1]
     for k in range(2):
-        torch.testing.assert_close(captured["latents"][k, :, :1], observation[0])
+        torch.testing.assert_close(captured["latents"][k][0, :, :1], observation[0])
 
 
 def test_ti2v_5b_without_weights_says_what_folder_is_expected(tmp_path):

@@ -109,7 +109,8 @@ def test_act_file_with_one_camera_and_no_instruction(tmp_path):
         read_episode(path)
     assert "episode_0.hdf5" in str(err.value) and "data.instruction" in str(err.value)
     meta = read_episode_meta(path)
-    assert meta == {"num_steps": 5, "cameras": ["top"], "instruction": None, "fps": 50.0, "embodiment": "aloha"}
+    assert meta == {"num_steps": 5, "cameras": ["top"], "image_shapes": {"top": (5, 6, 8, 3)}, "instruction": None,
+                    "fps": 50.0, "embodiment": "aloha"}
 
 
 def test_real_aloha_camera_names_are_aliases(tmp_path):

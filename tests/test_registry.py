@@ -53,14 +53,6 @@ def test_unknown_name_lists_the_available_ones():
     assert "unknown backbone 'nope'" in message and "tiny_dit" in message and "\n" not in message
 
 
-def test_unbuilt_names_fail_clearly_only_when_chosen():
-    factory = registry.load("reranker", "clip")
-    with pytest.raises(PluginError, match="not built yet"):
-        factory()
-    assert not registry.get_entry("reranker", "clip").built
-    assert registry.get_entry("backbone", "tiny_dit").built
-
-
 def test_a_broken_plugin_breaks_only_itself_and_names_its_distribution(site):
     fake_distribution(site, "broken-vidar-plugin", """
         [vidar.backbones]
@@ -114,5 +106,5 @@ def test_list_check_imports_each_plugin_and_reports_broken_ones(site, capsys):
         """, {"broken_idm_mod": "raise RuntimeError('weights folder missing')\n"})
     assert list_command(["idm", "reranker", "--check"]) == 0
     rows = {line.split()[1]: line for line in capsys.readouterr().out.splitlines()[1:]}
-    assert " ok " in rows["resnet"] and " ok " in rows["midm"] and "not built yet" in rows["clip"]
+    assert " ok " in rows["resnet"] and " ok " in rows["midm"] and " ok " in rows["clip"] and " ok " in rows["vlm"]
     assert "broken:" in rows["broken_idm"] and "weights folder missing" in rows["broken_idm"]

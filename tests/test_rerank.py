@@ -114,3 +114,55 @@ def test_aloha_limits_match_the_simulator():
     low, high = ALOHA.action_limits
     assert torch.allclose(torch.tensor(low), torch.tensor(sim.action_low, dtype=torch.float32), atol=1e-4)
     assert torch.allclose(torch.tensor(high), torch.tensor(sim.action_high, dtype=torch.float32), atol=1e-4)
+
+
+def tiny_clip_folder(folder):
+    """A random-initialised CLIPModel with a character-level CLIP tokenizer, saved the way a real one is."""
+    import json
+
+    from transformers import CLIPConfig, CLIPModel, CLIPTokenizer
+
+    chars = list("abcdefghijklmnopqrstuvwxyz0123456789.,'!?-")
+    vocab = {token: i for i, token in enumerate([*chars, *(c + "</w>" for c in chars), "<|startoftext|>",
+                                                 "<|endoftext|>"])}
+    folder.mkdir()
+    (folder / "vocab.json").write_text(json.dumps(vocab))
+    (folder / "merges.txt").write_text("#version: 0.2\n")
+    CLIPTokenizer(str(folder / "vocab.json"), str(folder / "merges.txt")).save_pretrained(folder)
+    config = CLIPConfig(
+        text_config=dict(vocab_size=len(vocab), hidden_size=16, intermediate_size=32, num_hidden_layers=1,
+                         num_attention_heads=2, max_position_embeddings=64, bos_token_id=len(vocab) - 2,
+                         eos_token_id=len(vocab) - 1),
+        vision_config=dict(hidden_size=16, intermediate_size=32, num_hidden_layers=1, num_attention_heads=2,
+                           image_size=32, patch_size=8),
+        projection_dim=8)
+    torch.manual_seed(0)
+    CLIPModel(config).save_pretrained(folder)
+    return folder
+
+
+def test_clip_reranker_scores_the_mean_frame_text_similarity_from_a_local_folder(tmp_path, compose_config):
+    from transformers import AutoTokenizer, CLIPModel
+
+    from vidar.rerank.clip import CLIP_MEAN, CLIP_STD, ClipReranker
+
+    folder = tiny_clip_folder(tmp_path / "clip")
+    reranker = builders.build_reranker(compose_config("reranker=clip", f"reranker.pretrained={folder}").reranker)
+    assert isinstance(reranker, ClipReranker)
+    a, b = moving_square(), moving_square(offset=8)
+    ranking = reranker.rank(candidates(a, b, a))
+    assert ranking.scores[0] == ranking.scores[2] and ranking.best in (0, 1)
+    # the same number by hand: frames 1..7 sampled uniformly (6 of them), resized to 32x32, CLIP-normalised
+    model, tokenizer = CLIPModel.from_pretrained(folder).eval(), AutoTokenizer.from_pretrained(folder)
+    index = torch.linspace(1, T - 1, 6).round().long()
+    images = torch.nn.functional.interpolate((b[index] + 1) / 2, size=(32, 32), mode="bilinear", antialias=True)
+    images = (images - torch.tensor(CLIP_MEAN).view(1, 3, 1, 1)) / torch.tensor(CLIP_STD).view(1, 3, 1, 1)
+    with torch.no_grad():
+        image = model.get_image_features(pixel_values=images).pooler_output
+        text = model.get_text_features(**tokenizer(["move the square"], return_tensors="pt")).pooler_output
+    expected = torch.nn.functional.cosine_similarity(image, text).mean()
+    assert torch.isclose(ranking.scores[1], expected, atol=1e-5)
+    with pytest.raises(ConfigError, match="needs reranker.pretrained=DIR"):
+        ClipReranker()
+    with pytest.raises(ConfigError, match="has no config.json"):
+        ClipReranker(pretrained=str(tmp_path))

@@ -101,8 +101,9 @@ def test_list_shows_every_builtin_and_its_state(run_cli):
     result = run_cli("list")
     assert result.returncode == 0
     lines = {line.split()[1]: line for line in result.stdout.splitlines()[1:]}
-    assert set(lines) >= {"tiny_dit", "wan22", "hunyuan", "resnet", "midm", "clip", "vlm", "heuristic"}
-    assert "not built yet" in lines["clip"] and "available" in lines["tiny_dit"] and "available" in lines["hunyuan"]
+    assert set(lines) >= {"tiny_dit", "wan22", "hunyuan", "resnet", "midm", "clip", "vlm", "heuristic", "action",
+                          "none", "scripted", "replay", "vidar"}
+    assert all("available" in lines[name] for name in ("clip", "tiny_dit", "hunyuan", "vidar"))
 
 
 def cli_tiny(*extra: str) -> list[str]:

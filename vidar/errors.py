@@ -16,7 +16,7 @@ class DataError(VidarError):
 
 
 class PluginError(VidarError):
-    """A plugin is unknown, not built yet, or fails to import."""
+    """A plugin is unknown or fails to import."""
 
 
 class TrainingError(VidarError):

@@ -27,9 +27,6 @@ GROUPS: dict[str, str] = {
 }
 """Config group name -> entry-point group."""
 
-UNBUILT_MODULE = "vidar.unbuilt"
-
-
 @dataclass(frozen=True)
 class Entry:
     """One registered plugin, as read from package metadata."""
@@ -47,11 +44,6 @@ class Entry:
     @property
     def top_level_package(self) -> str:
         return self.module.split(".", 1)[0]
-
-    @property
-    def built(self) -> bool:
-        """False for names vidar reserves for parts that are not built yet."""
-        return self.module != UNBUILT_MODULE
 
 
 def _group(kind: str) -> str:

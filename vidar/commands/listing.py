@@ -26,9 +26,7 @@ def list_command(args: Sequence[str]) -> int:
 
 
 def status(entry: registry.Entry, check: bool) -> str:
-    """'available' / 'not built yet', read from metadata; with check, whether the import works."""
-    if not entry.built:
-        return "not built yet"
+    """'available', read from metadata; with check, whether the import works."""
     if not check:
         return "available"
     try:

@@ -13,6 +13,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -72,7 +73,7 @@ class Ranking:
     """K scores (higher is better) and, per candidate, the named terms behind each score."""
 
     scores: Tensor
-    details: list[dict[str, float]]
+    details: list[dict[str, Any]]
 
     @property
     def best(self) -> int:
