@@ -89,3 +89,14 @@ def overfit_idm(model, frames, actions, lr: float, max_steps: int = 150):
             if accuracy == 1.0:
                 break
     return accuracy, step, terms
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory, cache_dir):
+    """A tiny `target=all` run (IDM and video model, 2 steps each) on synthetic data, trained through the CLI."""
+    run = tmp_path_factory.mktemp("tiny_run")
+    env = {**os.environ, "VIDAR_CACHE": str(cache_dir), "HYDRA_FULL_ERROR": "0"}
+    result = subprocess.run([sys.executable, "-m", "vidar", "train", *TINY, "stage=[finetune]", f"hydra.run.dir={run}"],
+                            capture_output=True, text=True, env=env, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return run

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import TINY
 from vidar.backbones.tiny_dit import TinyDiT
 from vidar.data.clips import clip_frame_times
 from vidar.errors import ConfigError
@@ -115,21 +114,6 @@ def test_the_none_reranker_makes_k_one(tmp_path):
     assert pipeline.calls == [[1000 * 100000]]  # one candidate, seeded by the scene
     with pytest.raises(ConfigError, match="replan_every must be between 1 and num_frames - 1 = 4"):
         VidarPolicy(pipeline, hold_pose, None, height=36, width=32, num_frames=5, fps=10.0, replan_every=9)
-
-
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory, cache_dir):
-    """A tiny `target=all` run (IDM and video model, 2 steps each) on synthetic data, trained through the CLI."""
-    import os
-    import subprocess
-    import sys
-
-    run = tmp_path_factory.mktemp("tiny_run")
-    env = {**os.environ, "VIDAR_CACHE": str(cache_dir), "HYDRA_FULL_ERROR": "0"}
-    result = subprocess.run([sys.executable, "-m", "vidar", "train", *TINY, "stage=[finetune]", f"hydra.run.dir={run}"],
-                            capture_output=True, text=True, env=env, timeout=300)
-    assert result.returncode == 0, result.stderr[-3000:]
-    return run
 
 
 def test_eval_policy_vidar_end_to_end_through_the_cli(run_cli, tiny_run, tmp_path):

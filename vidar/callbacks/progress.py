@@ -30,8 +30,7 @@ class StepProgressBar(TQDMProgressBar):
         n = trainer.global_step
         if bar is not None and self._should_update(n, bar.total):
             bar.n = n
-            bar.set_postfix(self.get_metrics(trainer, pl_module))
-            bar.refresh()
+            bar.set_postfix(self.get_metrics(trainer, pl_module))  # refreshes the bar
 
     def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if not self.train_progress_bar.disable:

@@ -1,0 +1,64 @@
+"""Loading a trained run back (vidar.runs): config, video stage weights or its latest checkpoint, the IDM."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from vidar.commands import train as train_command
+from vidar.errors import ConfigError
+from vidar.runs import identity, load_idm, load_video, read_config
+from vidar.stages import LAST, WEIGHTS, same_model
+
+
+def test_weights_identity_ignores_where_weights_come_from_but_not_their_shapes():
+    base = {"name": "wan22", "params": json.dumps({"preset": "tiny", "pretrained": None, "gradient_checkpointing": False})}
+    moved = {"name": "wan22", "params": json.dumps({"preset": "tiny", "pretrained": "/new/place",
+                                                    "gradient_checkpointing": True})}
+    other = {"name": "wan22", "params": json.dumps({"preset": "ti2v_5b", "pretrained": None})}
+    assert same_model(base, moved) and not same_model(base, other) and not same_model(None, base)
+
+
+def test_a_run_loads_from_its_weights_and_while_it_trains_from_its_latest_checkpoint(tiny_run, tmp_path):
+    module, cfg = load_video(tiny_run, device="cpu")
+    assert not module.training and cfg.data.height == 48
+    idm, _ = load_idm(tiny_run, device="cpu")
+    assert next(idm.parameters()).device.type == "cpu"
+    in_progress = tmp_path / "run"
+    shutil.copytree(tiny_run, in_progress)
+    (in_progress / "video" / "finetune" / WEIGHTS).unlink()  # as if the stage were still training
+    assert (in_progress / "video" / "finetune" / LAST).is_file()
+    from_checkpoint, _ = load_video(in_progress, device="cpu")
+    for (name, a), (_, b) in zip(module.state_dict().items(), from_checkpoint.state_dict().items()):
+        torch.testing.assert_close(a, b, msg=name)
+    shutil.rmtree(in_progress / "video")
+    with pytest.raises(ConfigError, match="holds neither weights.safetensors nor checkpoints/last.ckpt"):
+        load_video(in_progress, device="cpu")
+
+
+def test_the_config_is_written_when_training_starts(compose_config, tmp_path, monkeypatch):
+    seen = []
+
+    def stop(cfg, run_dir):
+        seen.append((run_dir / "config.yaml").is_file())
+        raise KeyboardInterrupt("stopped on purpose")
+
+    monkeypatch.setattr(train_command, "train_idm", stop)
+    with pytest.raises(KeyboardInterrupt):
+        train_command.train(compose_config("target=idm"), tmp_path)
+    assert seen == [True]
+
+
+def test_a_moved_weights_folder_is_given_at_load_time(compose_config, tmp_path):
+    cfg = compose_config("backbone=wan22", "backbone.preset=tiny", tiny=False)
+    OmegaConf.save(cfg, tmp_path / "config.yaml")
+    moved = read_config(tmp_path, pretrained="/data/Wan2.2-TI2V-5B-Diffusers")
+    assert moved.backbone.params.pretrained == "/data/Wan2.2-TI2V-5B-Diffusers"
+    assert same_model(identity(cfg.backbone), identity(moved.backbone))
+    OmegaConf.save(compose_config(), tmp_path / "config.yaml")
+    with pytest.raises(ConfigError, match="takes no `pretrained` folder"):
+        read_config(tmp_path, pretrained="/somewhere")
