@@ -190,3 +190,14 @@ def test_idm_replay_factory_gives_a_policy_for_idm_modules_only():
     assert factory(TinyModule()) is None
     policy = factory(IDMModule(ConstantIDM()))
     assert isinstance(policy, ReplayPolicy) and policy.model.__class__ is ConstantIDM
+
+
+def test_the_progress_bar_counts_the_stage_s_steps_across_epochs(tmp_path):
+    from vidar.callbacks.progress import StepProgressBar
+
+    bar = StepProgressBar()
+    trainer = L.Trainer(max_steps=6, accelerator="cpu", logger=False, callbacks=[bar], enable_model_summary=False,
+                        enable_checkpointing=False, default_root_dir=tmp_path / "finetune")
+    trainer.fit(TinyModule(), DataLoader(TensorDataset(torch.randn(4, 2)), batch_size=2))  # 2 steps an epoch
+    assert trainer.current_epoch == 3 and bar.train_progress_bar.n == 6 and bar.train_progress_bar.total == 6
+    assert bar.train_progress_bar.desc.startswith("finetune step")

@@ -38,13 +38,28 @@ def test_a_finished_run_is_skipped_when_run_again(compose_config, tmp_path):
     assert summary["video"][0]["skipped"] and weights.stat().st_mtime_ns == stamp
 
 
-def test_target_all_trains_video_then_idm_and_writes_validation_videos(compose_config, tmp_path):
+def test_target_all_trains_idm_then_video_and_writes_validation_videos(compose_config, tmp_path):
     summary = train(compose_config("stage=[finetune]"), tmp_path)
     assert summary["idm"]["global_step"] == 2
     samples = sorted((tmp_path / "video/finetune/samples").iterdir())
     assert {p.suffix for p in samples} == {".mp4", ".png"}
     metrics = (tmp_path / "video/finetune/version_0/metrics.csv").read_text()
     assert "train/loss" in metrics
+
+
+def test_target_all_ends_with_the_full_policy_evaluated_in_the_sim_with_the_run_s_idm(compose_config, tmp_path,
+                                                                                      capsys):
+    small = ["callbacks=sim_eval", "callbacks.aloha_eval.episodes=1", "callbacks.aloha_eval.max_steps=20",
+             "callbacks.aloha_eval.height=24", "callbacks.aloha_eval.width=32",
+             "callbacks.aloha_eval.policy_factory.camera_height=24", "callbacks.aloha_eval.policy_factory.camera_width=32",
+             "callbacks.aloha_eval.policy_factory.policy.candidates=2", "callbacks.aloha_eval.policy_factory.policy.steps=1"]
+    summary = train(compose_config("stage=[finetune]", *small), tmp_path)
+    assert [e["stage"] for e in summary["evaluations"]] == ["idm", "finetune"]
+    assert [e["policy"] for e in summary["evaluations"]] == ["ReplayPolicy", "VidarPolicy"]
+    results = json.loads(next((tmp_path / "video/finetune/eval").glob("step_*/results.json")).read_text())
+    chunks = results["per_episode"][0]["policy"]["chunks"]
+    assert chunks and len(chunks[0]["scores"]) == 2  # K = 2 candidates ranked by the default heuristic
+    assert "VidarPolicy on transfer_cube/clean: success rate" in capsys.readouterr().out
 
 
 def test_nan_loss_stops_training_with_a_clear_error(compose_config, tmp_path):

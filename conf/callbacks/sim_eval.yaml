@@ -11,7 +11,6 @@ aloha_eval:
   policy_factory:
     _target_: vidar.callbacks.RunPolicyFactory
     data: ${data}                   # the IDM's input size, the clip rate and the embodiment
-    idm_run: null                   # a run whose IDM decodes the video model's frames; null = this run's idm/
     frame_stride: 1                 # replay: the IDM sees every k-th 50 Hz step
     camera_height: ${oc.select:data.generate.height,120}   # render size: what the training episodes were recorded at
     camera_width: ${oc.select:data.generate.width,160}
@@ -38,3 +37,4 @@ aloha_eval:
   every_n_steps: null             # also evaluate every N optimizer steps; null: only at the end of a stage
   at_train_end: true
   skip_stages: [pretrain]         # stage folders not evaluated (pre-training is on other tasks)
+  idm_run: null                   # a run whose IDM decodes the video model's frames; null = this run's idm/

@@ -107,7 +107,8 @@ class AlohaEvalCallback(L.Callback):
     Logs `eval/success_rate` and `eval/stage_<k>` (rate of reaching reward stage k) through the trainer's
     loggers at the current global step, adds them to `trainer.callback_metrics`, and keeps results.json and
     the rollout videos under `<default_root_dir>/eval/step_XXXXXX/`. Only the global-zero process evaluates.
-    `skip_stages` names stage folders (e.g. `pretrain`) whose modules are not evaluated.
+    `skip_stages` names stage folders (e.g. `pretrain`) whose modules are not evaluated; `idm_run` gives the
+    factory the run whose IDM decodes the video model's frames.
     """
 
     def __init__(
@@ -128,6 +129,7 @@ class AlohaEvalCallback(L.Callback):
         every_n_steps: int | None = None,
         at_train_end: bool = True,
         skip_stages: tuple[str, ...] | list[str] = (),
+        idm_run: str | None = None,
     ) -> None:
         super().__init__()
         check_task_split(task, split)
@@ -135,6 +137,11 @@ class AlohaEvalCallback(L.Callback):
             raise ConfigError(f"every_n_steps must be a positive integer or null (only at the end), "
                               f"got {every_n_steps}")
         self.policy_factory = resolve_factory(policy_factory)
+        if idm_run is not None:  # the run whose IDM decodes the video model's frames (RunPolicyFactory)
+            if not hasattr(self.policy_factory, "idm_run"):
+                raise ConfigError(f"idm_run={idm_run} needs a policy_factory that decodes with an IDM "
+                                  "(vidar.callbacks.RunPolicyFactory)")
+            self.policy_factory.idm_run = str(idm_run)
         self.every_n_steps = None if every_n_steps is None else int(every_n_steps)
         self.at_train_end = at_train_end
         self.skip_stages = tuple(skip_stages or ())

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from vidar.data.clips import clip_frame_times
 from vidar.data.embodiment import get_embodiment
@@ -191,7 +191,7 @@ def from_parts(module, idm: torch.nn.Module, data: DictConfig, node: DictConfig 
 
     `data` is the video run's data node (clip rate, frame size, embodiment); `node` the policy settings.
     """
-    node = DictConfig(node) if not isinstance(node, DictConfig) else node
+    node = node if OmegaConf.is_config(node) else OmegaConf.create(node)
     pipeline = module.pipeline(steps=node.get("steps"), guidance_scale=node.get("guidance_scale"),
                                shift=node.get("shift"), sampler=node.get("sampler"),
                                max_batch=node.get("max_batch"), precision=str(node.get("precision") or "auto"))
