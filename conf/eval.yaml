@@ -9,8 +9,8 @@ split: clean               # clean | unseen_background | randomized
 episodes: 10
 seed: 100000               # episode k uses seed + k; far from collection seeds (0, 1, ...)
 instruction: null          # null = the task's default instruction
-height: 120                # per-camera render size
-width: 160
+camera_height: 120         # per-camera render size: the size the training episodes were recorded at
+camera_width: 160
 max_steps: 400             # simulator steps per episode (50 Hz)
 stop_on_success: false     # end an episode once the top reward stage is reached
 video_episodes: 2          # the first N rollouts are written as mp4 (videos/)

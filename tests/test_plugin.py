@@ -57,7 +57,7 @@ def test_plugin_reranker_prefers_the_sharp_video(plugin_site, monkeypatch):
 def test_a_third_party_policy_is_listed_and_evaluated_by_name(run_cli, plugin_site, tmp_path):
     listed = run_cli("list", "policy", env=with_plugin(plugin_site))
     assert listed.returncode == 0 and "vidar-example-plugin" in listed.stdout and "hold" in listed.stdout
-    result = run_cli("eval", "policy=hold", "episodes=1", "max_steps=20", "height=24", "width=32", "video_episodes=0",
+    result = run_cli("eval", "policy=hold", "episodes=1", "max_steps=20", "camera_height=24", "camera_width=32", "video_episodes=0",
                      "progress=false", f"hydra.run.dir={tmp_path}", env=with_plugin(plugin_site))
     assert result.returncode == 0, result.stderr[-3000:]
     assert "hold on transfer_cube/clean: success rate 0.00" in result.stdout

@@ -94,7 +94,7 @@ def test_open_loop_and_receding_horizon_plan_the_expected_number_of_times(mode, 
     policy = VidarPolicy(pipeline, hold_pose, HeuristicReranker(), height=36, width=32, num_frames=5, fps=10.0,
                          candidates=3, mode=mode, replan_every=replan_every)
     # 5 frames at 10 Hz: open loop executes 4 frames (20 steps) a plan, receding horizon 2 frames (10 steps)
-    results = evaluate_policy(policy, "transfer_cube", episodes=1, max_steps=50, height=24, width=32,
+    results = evaluate_policy(policy, "transfer_cube", episodes=1, max_steps=50, camera_height=24, camera_width=32,
                               out_dir=tmp_path, video_episodes=1, video_stride=5, progress=False)
     assert len(pipeline.calls) == plans and all(len(seeds) == 3 for seeds in pipeline.calls)
     assert len({tuple(seeds) for seeds in pipeline.calls}) == plans  # fresh seeds every plan
@@ -110,7 +110,7 @@ def test_the_none_reranker_makes_k_one(tmp_path):
     pipeline = FakePipeline()
     policy = VidarPolicy(pipeline, hold_pose, NoReranker(), height=36, width=32, num_frames=5, fps=10.0, candidates=4)
     assert policy.candidates == 1
-    evaluate_policy(policy, "transfer_cube", episodes=1, max_steps=10, height=24, width=32, progress=False)
+    evaluate_policy(policy, "transfer_cube", episodes=1, max_steps=10, camera_height=24, camera_width=32, progress=False)
     assert pipeline.calls == [[1000 * 100000]]  # one candidate, seeded by the scene
     with pytest.raises(ConfigError, match="replan_every must be between 1 and num_frames - 1 = 4"):
         VidarPolicy(pipeline, hold_pose, None, height=36, width=32, num_frames=5, fps=10.0, replan_every=9)
@@ -119,7 +119,7 @@ def test_the_none_reranker_makes_k_one(tmp_path):
 def test_eval_policy_vidar_end_to_end_through_the_cli(run_cli, tiny_run, tmp_path):
     out = tmp_path / "eval"
     result = run_cli("eval", "policy=vidar", f"policy.run={tiny_run}", "reranker=action", "policy.candidates=2",
-                     "policy.steps=2", "episodes=1", "max_steps=30", "height=24", "width=32", "video_episodes=1",
+                     "policy.steps=2", "episodes=1", "max_steps=30", "camera_height=24", "camera_width=32", "video_episodes=1",
                      "progress=false", f"hydra.run.dir={out}")
     assert result.returncode == 0, result.stderr[-3000:]
     assert "vidar on transfer_cube/clean: success rate" in result.stdout

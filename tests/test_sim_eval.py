@@ -30,11 +30,11 @@ from vidar.sim.env import CAMERAS, TASKS
 from vidar.sim.evaluate import evaluate_policy
 from vidar.stages import WEIGHTS, save_weights
 
-SMALL = dict(height=24, width=32)
+SMALL = dict(camera_height=24, camera_width=32)
 
 
 def test_scripted_policy_succeeds_and_eval_writes_results_and_a_video(compose_config, tmp_path):
-    cfg = compose_config("task=transfer_cube", "split=clean", "episodes=1", "height=24", "width=32",
+    cfg = compose_config("task=transfer_cube", "split=clean", "episodes=1", "camera_height=24", "camera_width=32",
                          "video_stride=10", "progress=false", command="eval")
     results = evaluate(cfg, tmp_path)
     assert results["success_rate"] == 1.0 and results["seeds"] == [100000]

@@ -50,8 +50,7 @@ def test_target_all_trains_idm_then_video_and_writes_validation_videos(compose_c
 def test_target_all_ends_with_the_full_policy_evaluated_in_the_sim_with_the_run_s_idm(compose_config, tmp_path,
                                                                                       capsys):
     small = ["callbacks=sim_eval", "callbacks.aloha_eval.episodes=1", "callbacks.aloha_eval.max_steps=20",
-             "callbacks.aloha_eval.height=24", "callbacks.aloha_eval.width=32",
-             "callbacks.aloha_eval.policy_factory.camera_height=24", "callbacks.aloha_eval.policy_factory.camera_width=32",
+             "callbacks.aloha_eval.camera_height=24", "callbacks.aloha_eval.camera_width=32",
              "callbacks.aloha_eval.policy_factory.policy.candidates=2", "callbacks.aloha_eval.policy_factory.policy.steps=1"]
     summary = train(compose_config("stage=[finetune]", *small), tmp_path)
     assert [e["stage"] for e in summary["evaluations"]] == ["idm", "finetune"]

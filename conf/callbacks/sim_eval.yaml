@@ -12,8 +12,8 @@ aloha_eval:
     _target_: vidar.callbacks.RunPolicyFactory
     data: ${data}                   # the IDM's input size, the clip rate and the embodiment
     frame_stride: 1                 # replay: the IDM sees every k-th 50 Hz step
-    camera_height: ${oc.select:data.generate.height,120}   # render size: what the training episodes were recorded at
-    camera_width: ${oc.select:data.generate.width,160}
+    camera_height: ${callbacks.aloha_eval.camera_height}   # replay records the expert at the render size
+    camera_width: ${callbacks.aloha_eval.camera_width}
     policy:                         # the Vidar policy's settings (conf/policy/vidar.yaml has them all)
       candidates: 4
       reranker: ${reranker}
@@ -26,8 +26,8 @@ aloha_eval:
   split: clean
   episodes: 2
   seed: 100000                    # far from collection seeds (0, 1, ...)
-  height: ${oc.select:data.generate.height,120}   # per-camera render size (the training episodes')
-  width: ${oc.select:data.generate.width,160}
+  camera_height: ${oc.select:data.generate.height,120}   # per-camera render size: the training episodes'
+  camera_width: ${oc.select:data.generate.width,160}
   max_steps: 400
   video_episodes: 1
   video_stride: 2                 # one video frame every N steps

@@ -44,8 +44,8 @@ def evaluate_policy(
     episodes: int = 10,
     seed: int = EVAL_SEED,
     out_dir: str | Path | None = None,
-    height: int = 120,
-    width: int = 160,
+    camera_height: int = 120,
+    camera_width: int = 160,
     max_steps: int = 400,
     video_episodes: int = 2,
     video_stride: int = 2,
@@ -57,7 +57,7 @@ def evaluate_policy(
 ) -> dict[str, Any]:
     """Run `episodes` rollouts of `policy` and return (and write to out_dir/results.json) the results.
 
-    `height` x `width` is the size of each rendered camera. The first `video_episodes` rollouts are
+    `camera_height` x `camera_width` is the size of each rendered camera (the training episodes' size). The first `video_episodes` rollouts are
     written as mp4 (`out_dir/videos/`), one frame every `video_stride` simulator steps, showing all
     three views aggregated (`video_view="all"`) or the top camera (`"top"`); when the policy has
     `imagined_frames()`, its imagined frames are placed beside the executed ones. `stop_on_success`
@@ -76,7 +76,7 @@ def evaluate_policy(
     out = Path(out_dir) if out_dir is not None else None
     instruction = instruction or TASKS[task]
     name = policy_name or type(policy).__name__
-    env = AlohaSim(task, split=split, height=height, width=width, max_steps=max_steps)
+    env = AlohaSim(task, split=split, height=camera_height, width=camera_width, max_steps=max_steps)
     seeds = [int(seed) + k for k in range(int(episodes))]
     start = time.perf_counter()
     rows: list[dict[str, Any]] = []
@@ -114,8 +114,8 @@ def evaluate_policy(
         "max_rewards": max_rewards,
         "clipped_steps": [r["clipped_steps"] for r in rows],
         "per_episode": rows,
-        "height": height,
-        "width": width,
+        "camera_height": camera_height,
+        "camera_width": camera_width,
         "max_steps": max_steps,
         "wall_time_s": round(wall, 3),
         "steps_per_second": round(sum(r["steps"] for r in rows) / max(wall, 1e-9), 2),
