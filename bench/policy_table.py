@@ -83,6 +83,7 @@ def main() -> None:
     parser.add_argument("--replan-every", type=int, default=8, help="receding horizon: frames executed per plan")
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--threads", type=int, default=1, help="CPU threads per eval process")
+    parser.add_argument("--summarize", action="store_true", help="only tabulate the rows OUT already holds")
     args = parser.parse_args()
     table = rows(args)
     chosen = args.rows.split(",") if args.rows else list(table)
@@ -90,12 +91,15 @@ def main() -> None:
     if unknown:
         parser.error(f"unknown rows {unknown}; choose from {', '.join(table)}")
     work = [(name, split) for name in chosen for split in args.splits.split(",")]
+    if args.summarize:
+        work = [(n, s) for n, s in work if (Path(args.out) / n / s / "results.json").is_file()]
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         done = dict(zip(work, pool.map(lambda item: run_row(item[0], table[item[0]], item[1], args), work)))
     lines = ["| row | split | episodes | success | reward stages 1-4 | plans | s per plan | chosen index counts |",
              "|---|---|---|---|---|---|---|---|", *(summary_row(n, s, done[(n, s)]) for n, s in work)]
     text = "\n".join(lines)
-    (Path(args.out) / "policy_table.md").write_text(text + "\n")
+    if not args.summarize:
+        (Path(args.out) / "policy_table.md").write_text(text + "\n")
     print(text)
 
 

@@ -15,13 +15,13 @@ aloha_eval:
     camera_height: ${callbacks.aloha_eval.camera_height}   # replay records the expert at the render size
     camera_width: ${callbacks.aloha_eval.camera_width}
     policy:                         # the Vidar policy's settings (conf/policy/vidar.yaml has them all)
-      candidates: 4
+      candidates: 3                 # K (the paper: 3)
       reranker: ${reranker}
-      mode: receding_horizon
+      mode: open_loop               # each imagined clip executed whole, then the next plan (cheap enough for CPUs)
       replan_every: null
-      steps: null
-      guidance_scale: null
-      sampler: null
+      sampler: unipc
+      steps: 10
+      guidance_scale: null          # null: the run's video.guidance_scale
   task: transfer_cube
   split: clean
   episodes: 2
