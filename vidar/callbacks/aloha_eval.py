@@ -145,10 +145,11 @@ class AlohaEvalCallback(L.Callback):
         self.every_n_steps = None if every_n_steps is None else int(every_n_steps)
         self.at_train_end = at_train_end
         self.skip_stages = tuple(skip_stages or ())
-        self.settings = dict(task=task, split=split, episodes=int(episodes), seed=int(seed), camera_height=int(camera_height),
-                             camera_width=int(camera_width), max_steps=int(max_steps), video_episodes=int(video_episodes),
-                             video_stride=int(video_stride), video_view=video_view, instruction=instruction,
-                             stop_on_success=stop_on_success)
+        self.settings = dict(
+            task=task, split=split, episodes=int(episodes), seed=int(seed), camera_height=int(camera_height),
+            camera_width=int(camera_width), max_steps=int(max_steps), video_episodes=int(video_episodes),
+            video_stride=int(video_stride), video_view=video_view, instruction=instruction,
+            stop_on_success=stop_on_success)
         self.history: list[dict[str, Any]] = []
         self._evaluated_step: int | None = None
         self._idle_noted = False

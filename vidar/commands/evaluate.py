@@ -27,7 +27,8 @@ def evaluate(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     policy = build_policy(cfg.policy)
     results = evaluate_policy(
         policy, cfg.task, split=cfg.split, episodes=cfg.episodes, seed=cfg.seed, out_dir=run_dir,
-        camera_height=cfg.camera_height, camera_width=cfg.camera_width, max_steps=cfg.max_steps, video_episodes=cfg.video_episodes,
+        camera_height=cfg.camera_height, camera_width=cfg.camera_width, max_steps=cfg.max_steps,
+        video_episodes=cfg.video_episodes,
         video_stride=cfg.get("video_stride", 2), video_view=cfg.get("video_view", "all"),
         instruction=cfg.get("instruction"), stop_on_success=cfg.get("stop_on_success", False),
         progress=cfg.get("progress", True), policy_name=str(cfg.policy.get("name", "policy")),

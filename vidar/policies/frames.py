@@ -30,7 +30,8 @@ def to_control_rate(actions: np.ndarray, times: np.ndarray, rate: float = CONTRO
     if np.any(np.diff(times) <= 0):
         raise ConfigError(f"frame times must increase, got {times.tolist()}")
     steps = np.arange(int(np.floor((times[-1] - times[0]) * rate + 1e-6)) + 1) / rate + times[0]
-    return np.stack([np.interp(steps, times, actions[:, j]) for j in range(actions.shape[1])], axis=1).astype(np.float32)
+    columns = [np.interp(steps, times, actions[:, j]) for j in range(actions.shape[1])]
+    return np.stack(columns, axis=1).astype(np.float32)
 
 
 def steps_of(frames: int, fps: float, rate: float = CONTROL_FPS) -> int:

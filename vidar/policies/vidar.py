@@ -70,7 +70,8 @@ class VidarPolicy:
         if mode not in MODES:
             raise ConfigError(f"policy.mode must be one of {', '.join(MODES)}, got {mode!r}")
         if int(num_frames) < 2:
-            raise ConfigError(f"policy.num_frames must be at least 2 (the observation and one future frame), got {num_frames}")
+            raise ConfigError(f"policy.num_frames must be at least 2 (the observation and one future frame), "
+                              f"got {num_frames}")
         if int(candidates) < 1:
             raise ConfigError(f"policy.candidates (K) must be a positive integer, got {candidates}")
         self.pipeline, self.decoder, self.reranker = pipeline, decoder, reranker
@@ -83,7 +84,8 @@ class VidarPolicy:
         if reranker is None:
             self.candidates = 1
         self.mode = mode
-        execute = self.num_frames - 1 if mode == "open_loop" else int(replan_every or max(1, (self.num_frames - 1) // 2))
+        half = max(1, (self.num_frames - 1) // 2)
+        execute = self.num_frames - 1 if mode == "open_loop" else int(replan_every or half)
         if not 1 <= execute <= self.num_frames - 1:
             raise ConfigError(f"policy.replan_every must be between 1 and num_frames - 1 = {self.num_frames - 1} "
                               f"frames, got {replan_every}")
@@ -220,5 +222,6 @@ def build(node: DictConfig) -> Policy:
     idm, idm_cfg = load_idm(idm_run, node.get("device"))
     if (idm_cfg.data.height, idm_cfg.data.width) != (cfg.data.height, cfg.data.width):
         raise ConfigError(f"the IDM of {idm_run} reads {idm_cfg.data.height}x{idm_cfg.data.width} frames but the "
-                          f"video model of {node.run} imagines {cfg.data.height}x{cfg.data.width}; use runs of one size")
+                          f"video model of {node.run} imagines {cfg.data.height}x{cfg.data.width}; "
+                          "use runs of one size")
     return from_parts(module, idm, cfg.data, node)

@@ -60,7 +60,8 @@ class ClipReranker(Reranker):
             self.model = CLIPModel.from_pretrained(folder, local_files_only=True).eval()
             self.tokenizer = AutoTokenizer.from_pretrained(folder, local_files_only=True)
         except (OSError, ValueError) as exc:
-            raise ConfigError(f"reranker.pretrained={folder}: cannot load a CLIPModel and its tokenizer ({exc})") from exc
+            raise ConfigError(f"reranker.pretrained={folder}: cannot load a CLIPModel and its tokenizer "
+                              f"({exc})") from exc
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"
         self.model.to(device)
