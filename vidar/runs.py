@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -132,9 +132,3 @@ def has_idm(run: str | Path) -> bool:
     """Whether a run folder holds IDM weights (finished or in progress)."""
     folder = Path(str(run)).expanduser() / "idm"
     return (folder / WEIGHTS).is_file() or (folder / LAST).is_file()
-
-
-def describe(cfg: DictConfig) -> dict[str, Any]:
-    """The parts of a run's config a results file records."""
-    return {"backbone": str(cfg.backbone.name), "idm": str(cfg.idm.name), "fps": float(cfg.data.fps),
-            "num_frames": int(cfg.data.num_frames), "height": int(cfg.data.height), "width": int(cfg.data.width)}

@@ -161,7 +161,7 @@ class VidarPolicy:
         else:
             chosen, scores, details = 0, [0.0], [{}]
         reranked = time.perf_counter()
-        actions = candidates.actions()[chosen] if candidates._actions is not None else self.decoder(videos[chosen])
+        actions = candidates.actions()[chosen] if candidates.decoded else self.decoder(videos[chosen])
         plan = to_control_rate(actions.numpy(), clip_frame_times(self.num_frames, self.fps))
         done = time.perf_counter()
         timing = {"generation": generated - start, "rerank": reranked - generated, "decode": done - reranked,

@@ -58,6 +58,11 @@ class Candidates:
     def __len__(self) -> int:
         return self.videos.shape[0]
 
+    @property
+    def decoded(self) -> bool:
+        """Whether `actions()` has run (a reranker asked for them), so they can be reused for free."""
+        return self._actions is not None
+
     def actions(self) -> Tensor:
         """Every candidate's actions [K, T, A], decoded once (needs `decode`)."""
         if self._actions is None:
