@@ -27,6 +27,7 @@ from vidar.errors import ConfigError
 from vidar.policies.base import EpisodeContext, Policy
 from vidar.policies.frames import CONTROL_FPS, FrameDecoder, steps_of, to_control_rate
 from vidar.rerank.base import Candidates, Reranker
+from vidar.video.io import to_uint8_frames
 
 if TYPE_CHECKING:
     from vidar.sim.env import Observation
@@ -110,11 +111,11 @@ class VidarPolicy:
         index = len(self.chunks)
         self.chunks.append({"chunk": index, "chosen": plan.chosen, "scores": plan.scores, "details": plan.details,
                             "steps": len(chunk), **{f"{k}_s": round(v, 4) for k, v in plan.timing.items()}})
-        frames = to_uint8(plan.videos[plan.chosen])
+        frames = to_uint8_frames(plan.videos[plan.chosen])
         step_frames = np.minimum(np.round(np.arange(len(chunk)) * self.fps / CONTROL_FPS).astype(int), len(frames) - 1)
         self._imagined.extend(frames[step_frames])
         if index == 0:
-            self._first_candidates = np.stack([to_uint8(video) for video in plan.videos])
+            self._first_candidates = np.stack([to_uint8_frames(video) for video in plan.videos])
         return chunk
 
     def imagined_frames(self) -> np.ndarray:
@@ -167,11 +168,6 @@ class VidarPolicy:
         timing = {"generation": generated - start, "rerank": reranked - generated, "decode": done - reranked,
                   "total": done - start}
         return Plan(videos, chosen, scores, details, plan, timing)
-
-
-def to_uint8(video: torch.Tensor) -> np.ndarray:
-    """[T, 3, H, W] in [-1, 1] -> uint8 [T, H, W, 3]."""
-    return ((video.clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()
 
 
 def _device(module: torch.nn.Module) -> torch.device:
