@@ -75,8 +75,8 @@ class FakePipeline:
         self.calls, self.backbone = [], torch.nn.Linear(1, 1)
 
     def __call__(self, first, prompts, num_frames, seeds):
-        self.calls.append(list(seeds))
-        k = len(seeds)
+        self.calls.append(list(seeds[0]))  # one list of K seeds per first frame
+        k = len(seeds[0])
         ramp = torch.linspace(0, 1, num_frames)[None, :, None, None, None]
         videos = first[:, None, None] * 0 + ramp * torch.arange(1, k + 1).view(k, 1, 1, 1, 1) / k - 0.5
         return videos.expand(1, k, num_frames, *first.shape[1:]).clone().clamp(-1, 1)

@@ -1,4 +1,4 @@
-"""`python -m vidar <command> [hydra overrides]`: train, generate, eval, collect, list."""
+"""`python -m vidar <command> [hydra overrides]`: train, generate, eval, collect, serve, list."""
 
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "generate": ("vidar.commands.generate:generate", "imagine videos from a trained run's video model"),
     "eval": ("vidar.commands.evaluate:evaluate", "run a policy in the MuJoCo ALOHA simulator"),
     "collect": ("vidar.commands.collect:collect", "record scripted demonstrations in the simulator"),
+    "serve": ("vidar.commands.serve:serve", "answer robots over websockets (openpi's protocol) with a policy"),
 }
 
 USAGE = """usage: python -m vidar <command> [key=value ...] [-m|--multirun] [--help]

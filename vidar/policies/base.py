@@ -9,7 +9,12 @@ ends the episode. A policy whose actions come from imagined video (pi = I o G) m
 
 Optional hooks: `episode_info()` (a dict the evaluator stores with the episode's results, e.g. the
 chosen candidate and timings of every chunk) and `extra_videos()` ({name: uint8 [T, H, W, 3]}, written
-beside the rollout video, e.g. the first chunk's K candidates).
+beside the rollout video, e.g. the first chunk's K candidates). For serving (`vidar serve`, one episode
+stream per connected robot): `fork()` (an independent copy for another robot that shares the models;
+without it the server deep-copies), `chunk_info()` (what the last act() decided: chosen candidate,
+scores, timings, sent with the reply), `chunk_steps` (the usual chunk length, announced to clients) and
+a classmethod `act_batch(policies, observations, instructions)` acting for several copies at once
+(the server batches concurrent requests through it).
 
 Policies are plugins like backbones and rerankers: a factory registered under the entry-point group
 `vidar.policies` takes the policy's Hydra node (`conf/policy/<name>.yaml`) and returns a `Policy`. The
@@ -19,10 +24,11 @@ built-ins (`scripted`, `replay`, `vidar`) register exactly so; a node's `name` m
 
 from __future__ import annotations
 
+import copy
 import importlib
 import json
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
@@ -89,6 +95,22 @@ class ChunkedPlan:
             rows = np.concatenate([rows, np.repeat(self.plan[-1:], n - len(rows), axis=0)])
         self.cursor += n
         return rows
+
+
+def fork(policy: Policy) -> Policy:
+    """An independent copy of `policy` for another episode stream: its own `fork()` (sharing models), else a deep copy."""
+    own = getattr(policy, "fork", None)
+    return own() if callable(own) else copy.deepcopy(policy)
+
+
+def act_batch(policies: Sequence[Policy], observations: Sequence[Observation],
+              instructions: Sequence[str]) -> list[np.ndarray]:
+    """Each policy's next chunk: one call to their class's `act_batch` when they share one, else one act() each."""
+    batched = getattr(type(policies[0]), "act_batch", None)
+    if len(policies) > 1 and callable(batched) and all(type(p) is type(policies[0]) for p in policies):
+        return list(batched(policies, observations, instructions))
+    return [policy.act(observation, instruction)
+            for policy, observation, instruction in zip(policies, observations, instructions)]
 
 
 def build_policy(node: DictConfig | dict | str) -> Policy:

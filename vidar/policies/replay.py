@@ -78,6 +78,11 @@ class ReplayPolicy:
         """The IDM's real-unit actions float32 [T, 14] for aggregated uint8 frames [T, H, W, 3]."""
         return self.decoder(frames).numpy()
 
+    @property
+    def chunk_steps(self) -> int | None:
+        """Steps per act() (None: the whole trajectory at once)."""
+        return self._plan.chunk
+
     def act(self, observation: Observation, instruction: str) -> np.ndarray:
         """The next `chunk` steps of the IDM's plan."""
         return self._plan.next_chunk()

@@ -25,6 +25,11 @@ class ScriptedPolicy:
 
         self._plan.start(expert_joint_trajectory(context.task, context.seed))
 
+    @property
+    def chunk_steps(self) -> int | None:
+        """Steps per act() (None: the whole trajectory at once)."""
+        return self._plan.chunk
+
     def act(self, observation: Observation, instruction: str) -> np.ndarray:
         """The next `chunk` steps of the expert's trajectory."""
         return self._plan.next_chunk()

@@ -10,8 +10,10 @@ frames, and the actions, interpolated from the clip rate to 50 Hz, are executed.
 
 from __future__ import annotations
 
+import copy
 import logging
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -106,7 +108,17 @@ class VidarPolicy:
 
     def act(self, observation: Observation, instruction: str) -> np.ndarray:
         """Plan from this observation and return the steps to execute before the next plan."""
-        plan = self.plan(observation.images, instruction)
+        return self.act_batch([self], [observation], [instruction])[0]
+
+    @classmethod
+    def act_batch(cls, policies: Sequence[VidarPolicy], observations: Sequence[Observation],
+                  instructions: Sequence[str]) -> list[np.ndarray]:
+        """act() for several episode streams (served robots) at once: their K candidates in one sampling call."""
+        plans = cls.plan_batch(policies, [o.images for o in observations], instructions)
+        return [policy.record(plan) for policy, plan in zip(policies, plans)]
+
+    def record(self, plan: Plan) -> np.ndarray:
+        """Keep what `plan` decided (episode info, imagined frames) and return the steps to execute."""
         chunk = plan.actions[: self.execute_steps]
         index = len(self.chunks)
         self.chunks.append({"chunk": index, "chosen": plan.chosen, "scores": plan.scores, "details": plan.details,
@@ -117,6 +129,31 @@ class VidarPolicy:
         if index == 0:
             self._first_candidates = np.stack([to_uint8_frames(video) for video in plan.videos])
         return chunk
+
+    def fork(self) -> VidarPolicy:
+        """Another episode stream over the same models (one per robot `vidar serve` answers)."""
+        clone = copy.copy(self)
+        clone.reset(EpisodeContext("", 0))
+        return clone
+
+    @property
+    def chunk_steps(self) -> int:
+        """Simulator (50 Hz) steps executed from each plan."""
+        return self.execute_steps
+
+    @property
+    def camera_size(self) -> tuple[int, int]:
+        """The top camera's size inside the unified frame: larger camera frames are resized down to it."""
+        y0, y1, x0, x1 = layout(self.spec, self.height, self.width)[self.spec.cameras[0].name]
+        return y1 - y0, x1 - x0
+
+    def chunk_info(self) -> dict[str, Any]:
+        """The last plan: chosen candidate, its score, every candidate's score, timings (seconds)."""
+        if not self.chunks:
+            return {}
+        last = self.chunks[-1]
+        return {"chosen": last["chosen"], "score": last["scores"][last["chosen"]], "scores": last["scores"],
+                "timing": {k[:-2]: v for k, v in last.items() if k.endswith("_s")}}
 
     def imagined_frames(self) -> np.ndarray:
         """The chosen imagined frame of every executed step (uint8 [steps, H, W, 3])."""
@@ -144,17 +181,39 @@ class VidarPolicy:
         frame = aggregate(images, self.spec, self.height, self.width)
         return torch.from_numpy(frame).permute(2, 0, 1).float().div(127.5).sub(1.0)
 
-    @torch.no_grad()
     def plan(self, images: dict[str, np.ndarray], instruction: str) -> Plan:
         """K candidates from the unified frame of `images`, the reranker's pick, its actions at 50 Hz."""
-        observation = self.observe(images)
-        device = _device(self.pipeline.backbone)
-        seeds = [self.seed + 1000 * self.context.seed + self.candidates * len(self.chunks) + k
-                 for k in range(self.candidates)]
+        return self.plan_batch([self], [images], [instruction])[0]
+
+    def seeds(self) -> list[int]:
+        """The K seeds of the next plan: from the scene seed and the chunk index, so episodes reproduce."""
+        return [self.seed + 1000 * self.context.seed + self.candidates * len(self.chunks) + k
+                for k in range(self.candidates)]
+
+    @staticmethod
+    @torch.no_grad()
+    def plan_batch(policies: Sequence[VidarPolicy], images: Sequence[dict[str, np.ndarray]],
+                   instructions: Sequence[str]) -> list[Plan]:
+        """One plan per policy; policies sharing a pipeline, horizon and K sample in one batched call."""
+        groups: dict[tuple, list[int]] = {}
+        for i, policy in enumerate(policies):
+            groups.setdefault((id(policy.pipeline), policy.num_frames, policy.candidates), []).append(i)
+        plans: list[Plan | None] = [None] * len(policies)
+        for rows in groups.values():
+            lead = policies[rows[0]]
+            observations = torch.stack([policies[i].observe(images[i]) for i in rows])
+            start = time.perf_counter()
+            videos = lead.pipeline(observations.to(_device(lead.pipeline.backbone)),
+                                   [build_prompt(policies[i].spec, instructions[i]) for i in rows],
+                                   lead.num_frames, [policies[i].seeds() for i in rows]).float().cpu()
+            generation = time.perf_counter() - start
+            for j, i in enumerate(rows):
+                plans[i] = policies[i].choose(videos[j], observations[j], instructions[i], generation)
+        return plans
+
+    def choose(self, videos: torch.Tensor, observation: torch.Tensor, instruction: str, generation: float) -> Plan:
+        """The reranker's pick among K videos [K, T, 3, H, W] and its actions at 50 Hz."""
         start = time.perf_counter()
-        videos = self.pipeline(observation[None].to(device), [build_prompt(self.spec, instruction)],
-                               self.num_frames, seeds)[0].float().cpu()
-        generated = time.perf_counter()
         candidates = Candidates(videos, observation, instruction, self.fps, self.spec, decode=self.decoder)
         if self.candidates > 1 and self.reranker is not None:
             ranking = self.reranker.rank(candidates)
@@ -165,8 +224,8 @@ class VidarPolicy:
         actions = candidates.actions()[chosen] if candidates.decoded else self.decoder(videos[chosen])
         plan = to_control_rate(actions.numpy(), clip_frame_times(self.num_frames, self.fps))
         done = time.perf_counter()
-        timing = {"generation": generated - start, "rerank": reranked - generated, "decode": done - reranked,
-                  "total": done - start}
+        timing = {"generation": generation, "rerank": reranked - start, "decode": done - reranked,
+                  "total": generation + done - start}
         return Plan(videos, chosen, scores, details, plan, timing)
 
 

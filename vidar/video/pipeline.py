@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -72,22 +73,28 @@ class VideoPipeline:
 
     @torch.no_grad()
     def __call__(self, first_frames: Tensor, prompts: Sequence[str], num_frames: int,
-                 seeds: Sequence[int] = (0,)) -> Tensor:
-        """Videos [B, K, num_frames, 3, H, W] in [-1, 1] from first frames [B, 3, H, W]; K = len(seeds)."""
+                 seeds: Sequence[int] | Sequence[Sequence[int]] = (0,)) -> Tensor:
+        """Videos [B, K, num_frames, 3, H, W] in [-1, 1] from first frames [B, 3, H, W].
+
+        `seeds`: K seeds shared by every first frame, or one list of K seeds per first frame.
+        """
         if first_frames.dim() != 4 or first_frames.shape[1] != 3:
             raise ConfigError(f"first frames must be [B, 3, H, W], got {tuple(first_frames.shape)}")
         if len(prompts) != first_frames.shape[0]:
             raise ConfigError(f"{len(prompts)} prompts for {first_frames.shape[0]} first frames; give one each")
-        if not seeds:
-            raise ConfigError("sampling needs at least one seed (one candidate)")
-        backbone, k, b = self.backbone, len(seeds), first_frames.shape[0]
+        b = first_frames.shape[0]
+        rows = [list(s) for s in seeds] if len(seeds) and np.ndim(seeds[0]) > 0 else [list(seeds)] * b
+        if len(rows) != b or not rows[0] or any(len(row) != len(rows[0]) for row in rows):
+            raise ConfigError(f"sampling needs K >= 1 seeds, shared or one equal-length list per first frame "
+                              f"({b}), got {seeds}")
+        backbone, k = self.backbone, len(rows[0])
         device = first_frames.device
         with self.autocast(device):
             condition = backbone.encode(first_frames[:, None]).float()  # [B, C, T'?, h, w]
             n_cond = backbone.condition_latent_frames
             condition = condition[:, :, :n_cond].repeat_interleave(k, 0)
             shape = (condition.shape[1], backbone.latent_frames(num_frames), *condition.shape[3:])
-            noise = flow.seeded_noise(shape, list(seeds) * b, device=device, dtype=torch.float32)
+            noise = flow.seeded_noise(shape, [s for row in rows for s in row], device=device, dtype=torch.float32)
             text = self.encode_text(list(prompts)).repeat_interleave(k)
             empty = self.encode_text([""]) if self.guided else None
             per_batch = self.candidates_per_batch(b * k)

@@ -1,0 +1,55 @@
+"""`python -m vidar serve policy=... [host= port=]`: a policy answered over openpi's websocket protocol."""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig
+
+log = logging.getLogger(__name__)
+
+try:  # see vidar.commands.evaluate: triton must load before Mesa's LLVM
+    import triton  # noqa: F401
+except ImportError:
+    pass
+
+
+def serve(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
+    """Build `cfg.policy` and serve it until Ctrl-C (or `max_requests` replies); returns the server's counters."""
+    from vidar.data.embodiment import get_embodiment
+    from vidar.errors import ConfigError
+    from vidar.policies import EpisodeContext, build_policy
+    from vidar.serve.messages import RequestReader
+    from vidar.serve.server import PolicyServer, is_loopback
+
+    api_key = os.environ.get(str(cfg.api_key_env)) if cfg.get("api_key_env") else None
+    if not is_loopback(str(cfg.host)) and not api_key:  # before any weights load
+        raise ConfigError(f"host={cfg.host} serves other machines and needs an API key: export {cfg.api_key_env}=<key> "
+                          "(the clients send it as 'Authorization: Api-Key <key>'), or bind host=127.0.0.1")
+    size = (cfg.camera_height, cfg.camera_width)
+    if (size[0] is None) != (size[1] is None):
+        raise ConfigError("set both camera_height and camera_width, or neither")
+    reader = RequestReader(
+        get_embodiment(str(cfg.embodiment)), cameras=dict(cfg.cameras), camera_size=None if size[0] is None else size,
+        prompt=cfg.get("prompt"), default_episode=EpisodeContext(str(cfg.task), int(cfg.seed), str(cfg.split)),
+        require_all_cameras=cfg.get("require_all_cameras", True),
+    )
+    name = str(cfg.policy.get("name", "policy"))
+    policy = build_policy(cfg.policy)
+    server = PolicyServer(
+        policy, reader, host=str(cfg.host), port=int(cfg.port), api_key=api_key, max_batch=int(cfg.max_batch),
+        max_message_bytes=int(float(cfg.max_message_mb) * 2**20), max_clients=int(cfg.max_clients),
+        max_requests=cfg.get("max_requests"), policy_name=name,
+    )
+    secured = "API key required" if api_key else "no API key (loopback only)"
+    try:
+        server.serve_forever(ready=lambda url: print(f"vidar serve: policy {name} on {url} ({secured}; "
+                                                      f"health: {url.replace('ws', 'http', 1)}/healthz)", flush=True))
+    except KeyboardInterrupt:
+        pass
+    print(f"vidar serve: stopped after {server.stats['answered']} replies to {server.stats['connections']} clients "
+          f"({server.stats['errors']} errors)", flush=True)
+    return dict(server.stats)

@@ -1,0 +1,346 @@
+"""A policy behind openpi's websocket protocol: several robots at once, requests answered in arrival order.
+
+On connect the server sends its metadata (action dimension, chunk length, control rate, cameras); then
+every binary message is a request (`vidar.serve.messages`) and the reply is the msgpack map
+`{"actions": [n, 14], "chosen", "score", "scores", "server_timing": {..._ms}, "request_id"}`. A bad
+message gets a text frame naming the problem (openpi-client raises it as a RuntimeError) and the
+connection stays open. Each connection is one episode stream with its own copy of the policy
+(`policies.base.fork`, sharing the models). One worker thread runs the policy: requests wait in one
+first-in first-out queue, and up to `max_batch` requests waiting together go to the policy at once
+(`policies.base.act_batch`: one batched sampling call for the Vidar policy). `/healthz` answers from
+the event loop without touching the policy.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import hmac
+import http
+import ipaddress
+import itertools
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+import websockets
+from websockets.asyncio.server import Request as HttpRequest
+from websockets.asyncio.server import Response, ServerConnection, serve
+from websockets.frames import CloseCode
+
+from vidar.errors import ConfigError, VidarError
+from vidar.policies.base import ACTION_DIM, Policy, act_batch, check_chunk, fork
+from vidar.serve import wire
+from vidar.serve.messages import BadRequest, Request, RequestReader
+
+log = logging.getLogger(__name__)
+
+CONTROL_HZ = 50
+HARD_LIMIT_FACTOR = 4  # messages beyond this many times max_message_bytes close the connection (websockets' max_size)
+
+
+def is_loopback(host: str) -> bool:
+    """Whether `host` is reachable from this machine only."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+@dataclass
+class Session:
+    """One connected robot: its own copy of the policy and where its episode stands."""
+
+    number: int
+    policy: Policy
+    started: bool = False
+    requests: int = 0
+    prev_total_ms: float | None = None
+
+
+@dataclass
+class Job:
+    """A decoded request waiting for the worker."""
+
+    session: Session
+    request: Request
+    received: float
+    future: asyncio.Future
+    cancelled: bool = False
+    enqueued: float = field(default_factory=time.perf_counter)
+
+
+class PolicyServer:
+    """`vidar serve`: a policy answered over websockets + msgpack (see the module docstring)."""
+
+    def __init__(
+        self,
+        policy: Policy,
+        reader: RequestReader,
+        host: str = "127.0.0.1",
+        port: int = 8000,
+        api_key: str | None = None,
+        max_batch: int = 1,
+        max_message_bytes: int = 16 * 2**20,
+        max_clients: int = 64,
+        max_requests: int | None = None,
+        policy_name: str = "policy",
+    ) -> None:
+        if not is_loopback(host) and not api_key:
+            raise ConfigError(f"serving on {host} reaches beyond this machine and needs an API key: set the "
+                              "environment variable that serve.api_key_env names (default VIDAR_API_KEY), "
+                              "or bind host=127.0.0.1")
+        if int(max_batch) < 1 or int(max_clients) < 1 or int(max_message_bytes) < 1024:
+            raise ConfigError("serve.max_batch and serve.max_clients must be positive and serve.max_message_mb at "
+                              f"least 0.001, got {max_batch}, {max_clients}, {max_message_bytes / 2**20:.4f}")
+        wire.hide_credentials()
+        self.policy, self.reader = policy, reader
+        self.host, self.port = host, int(port)
+        self._api_key = api_key.encode() if api_key else None
+        self.max_batch, self.max_clients = int(max_batch), int(max_clients)
+        self.max_message_bytes = int(max_message_bytes)
+        self.max_requests = None if max_requests is None else int(max_requests)
+        self.policy_name = policy_name
+        self.stats = {"connections": 0, "refused": 0, "requests": 0, "answered": 0, "errors": 0, "batches": 0,
+                      "batched_requests": 0, "dropped": 0}
+        self._numbers = itertools.count()
+        self._sessions: set[int] = set()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._queue: asyncio.Queue[Job] | None = None
+        self._executor: concurrent.futures.ThreadPoolExecutor | None = None
+
+    # --- what clients are told -----------------------------------------------------------------
+
+    def metadata(self) -> dict[str, Any]:
+        """Sent once on connect: what the server expects and returns."""
+        from vidar import __version__
+
+        steps = getattr(self.policy, "chunk_steps", None)
+        size = self.reader.camera_size or getattr(self.policy, "camera_size", None)
+        return {
+            "server": "vidar", "version": __version__, "policy": self.policy_name,
+            "action_dim": ACTION_DIM, "state_dim": ACTION_DIM, "action_horizon": steps, "control_hz": CONTROL_HZ,
+            "cameras": list(self.reader.cameras), "image_size": None if size is None else [int(n) for n in size],
+            "image_format": "uint8 [H, W, 3] or [3, H, W]", "prompt_required": self.reader.prompt is None,
+            "max_message_bytes": self.max_message_bytes, "max_batch": self.max_batch,
+        }
+
+    def health(self) -> dict[str, Any]:
+        """/healthz: alive, and how busy."""
+        queued = self._queue.qsize() if self._queue is not None else 0
+        return {"status": "ok", "policy": self.policy_name, "clients": len(self._sessions), "queued": queued,
+                **{k: self.stats[k] for k in ("requests", "answered", "errors")}}
+
+    # --- running -------------------------------------------------------------------------------
+
+    def serve_forever(self, ready: Callable[[str], None] | None = None) -> None:
+        """Serve until stopped (Ctrl-C, or `max_requests` answered)."""
+        asyncio.run(self.run(ready))
+
+    async def run(self, ready: Callable[[str], None] | None = None) -> None:
+        """Serve in the running event loop; `ready(url)` is called once the socket listens."""
+        self._loop = asyncio.get_running_loop()
+        self._stop, self._queue = asyncio.Event(), asyncio.Queue()
+        self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="vidar-policy")
+        worker = asyncio.create_task(self._worker())
+        try:
+            async with serve(self._handler, self.host, self.port, compression=None,
+                             max_size=self.max_message_bytes * HARD_LIMIT_FACTOR,
+                             process_request=self._process_request) as server:
+                self.port = server.sockets[0].getsockname()[1]
+                log.info("vidar serve: %s on %s (max_batch %d)", self.policy_name, self.url, self.max_batch)
+                if ready is not None:
+                    ready(self.url)
+                await self._stop.wait()
+        finally:
+            worker.cancel()
+            self._executor.shutdown(wait=False, cancel_futures=True)
+
+    @property
+    def url(self) -> str:
+        """ws://host:port the server listens on."""
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"ws://{host}:{self.port}"
+
+    def stop(self) -> None:
+        """Stop serving (thread-safe)."""
+        if self._loop is not None and self._stop is not None:
+            self._loop.call_soon_threadsafe(self._stop.set)
+
+    # --- connections ---------------------------------------------------------------------------
+
+    def _process_request(self, connection: ServerConnection, request: HttpRequest) -> Response | None:
+        if request.path.split("?")[0] == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, json.dumps(self.health()) + "\n")
+        return None
+
+    def _authorized(self, header: str | None) -> bool:
+        if self._api_key is None:
+            return True
+        scheme, _, given = (header or "").strip().partition(" ")
+        if scheme.lower() not in ("api-key", "bearer"):
+            return False
+        return hmac.compare_digest(given.strip().encode(), self._api_key)
+
+    async def _handler(self, connection: ServerConnection) -> None:
+        if not self._authorized(connection.request.headers.get("Authorization")):
+            self.stats["refused"] += 1
+            log.warning("vidar serve: refused a connection from %s: missing or wrong API key", connection.remote_address)
+            await connection.close(CloseCode.POLICY_VIOLATION,
+                                   "missing or wrong API key: send the header 'Authorization: Api-Key <key>'")
+            return
+        if len(self._sessions) >= self.max_clients:
+            self.stats["refused"] += 1
+            await connection.close(CloseCode.TRY_AGAIN_LATER,
+                                   f"the server already serves {self.max_clients} clients (serve.max_clients)")
+            return
+        session = Session(next(self._numbers), fork(self.policy))
+        self._sessions.add(session.number)
+        self.stats["connections"] += 1
+        log.info("vidar serve: client %d connected from %s", session.number, connection.remote_address)
+        try:
+            await connection.send(wire.pack(self.metadata()))
+            async for message in connection:
+                reply = await self._answer(session, message, connection)
+                if reply is None:
+                    break
+                await connection.send(reply)
+                self._count_answer()
+        except websockets.ConnectionClosed:
+            pass
+        finally:
+            self._sessions.discard(session.number)
+            log.info("vidar serve: client %d gone after %d requests", session.number, session.requests)
+
+    def _count_answer(self) -> None:
+        self.stats["answered"] += 1
+        if self.max_requests is not None and self.stats["answered"] >= self.max_requests and self._stop is not None:
+            self._stop.set()
+
+    async def _answer(self, session: Session, message: bytes | str, connection: ServerConnection) -> bytes | str | None:
+        """The reply to one message (a text frame for a bad one); None when the client left while it waited."""
+        received = time.perf_counter()
+        self.stats["requests"] += 1
+        session.requests += 1
+        try:
+            if isinstance(message, str):
+                raise BadRequest("got a text frame; send binary msgpack (openpi_client.msgpack_numpy.packb)")
+            request = self.reader.read(wire.unpack(message, self.max_message_bytes))
+        except VidarError as error:
+            self.stats["errors"] += 1
+            log.info("vidar serve: client %d: bad request: %s", session.number, error)
+            return f"vidar serve: bad request: {error}"
+        job = Job(session, request, received, self._loop.create_future())
+        await self._queue.put(job)
+        closed = asyncio.ensure_future(connection.wait_closed())
+        try:
+            await asyncio.wait({job.future, closed}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            closed.cancel()
+        if not job.future.done():  # the client left: its queued request is skipped, a running one discarded
+            job.cancelled = True
+            self.stats["dropped"] += 1
+            return None
+        reply = job.future.result()
+        if isinstance(reply, str):
+            self.stats["errors"] += 1
+            return reply
+        total_ms = (time.perf_counter() - received) * 1000
+        reply["server_timing"]["total_ms"] = round(total_ms, 3)
+        if session.prev_total_ms is not None:
+            reply["server_timing"]["prev_total_ms"] = round(session.prev_total_ms, 3)
+        session.prev_total_ms = total_ms
+        if request.request_id is not None:
+            reply["request_id"] = request.request_id
+        return wire.pack(reply)
+
+    # --- the worker ----------------------------------------------------------------------------
+
+    async def _worker(self) -> None:
+        while True:
+            batch = [await self._queue.get()]
+            while len(batch) < self.max_batch and not self._queue.empty():
+                batch.append(self._queue.get_nowait())
+            batch = [job for job in batch if not job.cancelled]
+            if not batch:
+                continue
+            self.stats["batches"] += 1
+            self.stats["batched_requests"] += len(batch)
+            replies = await self._loop.run_in_executor(self._executor, self._act, batch)
+            for job, reply in zip(batch, replies):
+                if not job.future.done():
+                    job.future.set_result(reply)
+
+    def _act(self, batch: Sequence[Job]) -> list[dict[str, Any] | str]:
+        """Replies for a batch (in the worker thread): reset new episodes, act together, or one by one on error."""
+        start = time.perf_counter()
+        try:
+            for job in batch:
+                self._start_episode(job)
+            chunks = act_batch([job.session.policy for job in batch], [job.request.observation for job in batch],
+                               [job.request.instruction for job in batch])
+            chunks = [check_chunk(chunk, self.policy_name) for chunk in chunks]
+        except Exception as error:
+            if len(batch) > 1:  # find whose request fails; the others are still answered
+                return [reply for job in batch for reply in self._act([job])]
+            log.exception("vidar serve: the policy failed on a request of client %d", batch[0].session.number)
+            return [f"vidar serve: policy error: {type(error).__name__}: {error}"]
+        infer_ms = (time.perf_counter() - start) * 1000
+        return [self._reply(job, chunk, start, infer_ms, len(batch)) for job, chunk in zip(batch, chunks)]
+
+    def _start_episode(self, job: Job) -> None:
+        session, episode = job.session, job.request.episode
+        if episode is not None or not session.started:
+            context = episode or self.reader.default_episode
+            if not context.instruction:
+                context = replace(context, instruction=job.request.instruction)
+            session.policy.reset(context)
+            session.started = True
+
+    @staticmethod
+    def _reply(job: Job, chunk: np.ndarray, start: float, infer_ms: float, batch: int) -> dict[str, Any]:
+        info_hook = getattr(job.session.policy, "chunk_info", None)
+        info = dict(info_hook() or {}) if callable(info_hook) else {}
+        timing = {f"{k}_ms": round(float(v) * 1000, 3) for k, v in info.pop("timing", {}).items()}
+        timing.update(infer_ms=round(infer_ms, 3), queue_ms=round((start - job.enqueued) * 1000, 3), batch=batch)
+        return {"actions": chunk, **info, "server_timing": timing}
+
+
+class BackgroundServer:
+    """A PolicyServer on a thread of its own (tests, benchmarks, notebooks): `with BackgroundServer(s) as url:`."""
+
+    def __init__(self, server: PolicyServer, timeout_s: float = 60.0) -> None:
+        self.server, self.timeout_s = server, float(timeout_s)
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+
+    def __enter__(self) -> str:
+        ready = threading.Event()
+
+        def target() -> None:
+            try:
+                self.server.serve_forever(ready=lambda url: ready.set())
+            except BaseException as error:  # noqa: BLE001 - handed to the thread that started the server
+                self._error = error
+                ready.set()
+
+        self._thread = threading.Thread(target=target, name="vidar-serve", daemon=True)
+        self._thread.start()
+        if not ready.wait(self.timeout_s):
+            raise RuntimeError(f"the policy server did not start within {self.timeout_s:g} s")
+        if self._error is not None:
+            raise self._error
+        return self.server.url
+
+    def __exit__(self, *exc: object) -> None:
+        self.server.stop()
+        if self._thread is not None:
+            self._thread.join(self.timeout_s)
