@@ -65,7 +65,8 @@ def readme_commands() -> list[str]:
 
 def test_readme_quick_start_has_two_commands_and_ci_runs_the_test_one_verbatim():
     commands = readme_commands()
-    assert commands == ["pip install -e . && python -m vidar train", 'pip install -e ".[test]" && python -m pytest']
+    assert commands == ["pip install -e . && python -m vidar train",
+                        'pip install -e ".[test]" && pip install --no-deps "openpi-client==0.1.2" && python -m pytest']
     assert commands[1] in (ROOT / ".ci" / "run").read_text().splitlines()
 
 

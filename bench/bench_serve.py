@@ -1,0 +1,189 @@
+"""`vidar serve`'s costs: the round trip over the wire vs the same policy in process, and throughput.
+
+1. Overhead: `RemotePolicy.act` against a server in another process minus `policy.act` in this one, on
+   the same observations, alternated, at the simulator's camera size (120x160) and a real ALOHA's
+   (480x640, whose unified frame is 640x720 at full scale). Two policies: `scripted` (acting costs
+   nothing, so the difference is the wire alone) and the Vidar policy of the embedded default (tiny DiT,
+   random init, K = 3, heuristic reranker, ResNet-18 IDM), whose planning time the overhead is set
+   against (goal: at most 5 ms or 5% of planning, whichever is larger). Also the round trip minus the
+   server's own act time (the reply's `server_timing.infer_ms`): the wire alone, free of the policy's
+   run-to-run noise.
+2. Throughput of the Vidar policy with 1, 4 and 8 clients at once, without (max_batch 1) and with
+   (max_batch 8) batching of concurrent requests into one sampling call.
+
+Run: python bench/bench_serve.py [--repeats 15 --requests 6 --steps 10]
+(the server runs as `python bench/bench_serve.py --child ...`, a process of its own, as on a GPU box)
+"""
+
+from __future__ import annotations
+
+import os
+
+# Client and server share this machine's cores here (on a robot they do not): idle OpenMP threads of one process
+# must not spin-wait on the cores the other is computing on. Set before torch loads; the server inherits it.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import argparse  # noqa: E402
+import statistics  # noqa: E402
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from vidar.data.embodiment import ALOHA, get_embodiment  # noqa: E402
+from vidar.policies import EpisodeContext, build_policy  # noqa: E402
+from vidar.policies.remote import RemotePolicy  # noqa: E402
+from vidar.sim.env import Observation  # noqa: E402
+
+SIZES = {"sim 120x160": (120, 160), "ALOHA 480x640": (480, 640)}
+
+
+def vidar_policy(steps: int):
+    """The embedded default's Vidar policy shape with random weights (seeded: the same in every process)."""
+    from vidar.backbones.tiny_dit import TinyDiT
+    from vidar.idm.resnet import ResNetIDM
+    from vidar.policies.frames import FrameDecoder
+    from vidar.policies.vidar import VidarPolicy
+    from vidar.rerank.heuristic import HeuristicReranker
+    from vidar.video.pipeline import VideoPipeline
+
+    torch.manual_seed(0)
+    pipeline = VideoPipeline(TinyDiT().eval(), steps=steps, guidance_scale=2.0, shift=3.0, sampler="unipc")
+    idm = ResNetIDM(depth=18).eval()
+    idm.normalizer.fit(torch.randn(64, 14))
+    return VidarPolicy(pipeline, FrameDecoder(idm), HeuristicReranker(), 72, 64, 8, 10.0, candidates=3,
+                       mode="receding_horizon")
+
+
+def make_policy(name: str, steps: int):
+    return vidar_policy(steps) if name == "vidar" else build_policy({"name": "scripted", "chunk": 50})
+
+
+def child(args: argparse.Namespace) -> None:
+    """Serve one policy on a free loopback port and print its URL."""
+    from vidar.serve.messages import RequestReader
+    from vidar.serve.server import PolicyServer
+
+    reader = RequestReader(get_embodiment("aloha"), default_episode=EpisodeContext("transfer_cube", 0))
+    server = PolicyServer(make_policy(args.policy, args.steps), reader, port=0, max_batch=args.max_batch,
+                          policy_name=args.policy)
+    server.serve_forever(ready=lambda url: print(url, flush=True))
+
+
+class Served:
+    """A server process for one policy and batch size."""
+
+    def __init__(self, policy: str, steps: int, max_batch: int = 1) -> None:
+        self.process = subprocess.Popen(
+            [sys.executable, __file__, "--child", "--policy", policy, "--steps", str(steps), "--max-batch",
+             str(max_batch)], stdout=subprocess.PIPE, text=True)
+        self.url = self.process.stdout.readline().strip()
+        if not self.url.startswith("ws://"):
+            raise RuntimeError(f"the server did not start (printed {self.url!r})")
+
+    def __enter__(self) -> str:
+        return self.url
+
+    def __exit__(self, *exc: object) -> None:
+        self.process.terminate()
+        self.process.wait(30)
+
+
+def observation(size: tuple[int, int], seed: int = 0) -> Observation:
+    rng = np.random.default_rng(seed)
+    images = {name: rng.integers(0, 255, (*size, 3), dtype=np.uint8) for name in ALOHA.camera_names}
+    return Observation(qpos=np.zeros(14, np.float32), qvel=np.zeros(14, np.float32), images=images)
+
+
+def overhead(policy_name: str, size: tuple[int, int], repeats: int,
+             steps: int) -> tuple[float, float, float, float]:
+    """Medians (seconds) of: in-process act, remote act, their paired difference, remote act minus the server's act."""
+    local = make_policy(policy_name, steps)
+    obs = observation(size)
+    with Served(policy_name, steps) as url:
+        remote = RemotePolicy(url, timeout_s=600)
+        for policy in (local, remote):
+            policy.reset(EpisodeContext("transfer_cube", 0))
+            policy.act(obs, "transfer the cube")  # warm-up
+        pairs = []
+        for _ in range(repeats):
+            times = []
+            for policy in (local, remote):
+                start = time.perf_counter()
+                policy.act(obs, "transfer the cube")
+                times.append(time.perf_counter() - start)
+            pairs.append(times)
+        remote.close()
+    wire = [c["round_trip_ms"] / 1000 - c["server_timing"]["infer_ms"] / 1000 for c in remote.chunks[-repeats:]]
+    locals_, remotes = [p[0] for p in pairs], [p[1] for p in pairs]
+    return (statistics.median(locals_), statistics.median(remotes), statistics.median(r - a for a, r in pairs),
+            statistics.median(wire))
+
+
+def throughput(clients: int, max_batch: int, requests: int, steps: int) -> tuple[float, float]:
+    """Requests per second and the median latency of `clients` robots sending `requests` each at once."""
+    with Served("vidar", steps, max_batch) as url:
+        robots = [RemotePolicy(url, timeout_s=600) for _ in range(clients)]
+        for k, robot in enumerate(robots):
+            robot.reset(EpisodeContext("transfer_cube", k))
+            robot.act(observation((120, 160), k), "transfer the cube")  # warm-up and episode start
+        latencies: list[float] = []
+        barrier = threading.Barrier(clients + 1)
+
+        def run(robot: RemotePolicy, k: int) -> None:
+            obs = observation((120, 160), k)
+            barrier.wait()
+            for _ in range(requests):
+                start = time.perf_counter()
+                robot.act(obs, "transfer the cube")
+                latencies.append(time.perf_counter() - start)
+
+        threads = [threading.Thread(target=run, args=(robot, k)) for k, robot in enumerate(robots)]
+        for thread in threads:
+            thread.start()
+        barrier.wait()
+        start = time.perf_counter()
+        for thread in threads:
+            thread.join()
+        wall = time.perf_counter() - start
+        for robot in robots:
+            robot.close()
+    return clients * requests / wall, statistics.median(latencies)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--requests", type=int, default=6)
+    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--policy", default="vidar", help=argparse.SUPPRESS)
+    parser.add_argument("--max-batch", type=int, default=1, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        child(args)
+        return
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; vidar policy: tiny DiT random init, "
+          f"72x64 unified frame, 8 frames, {args.steps} UniPC steps, K=3, heuristic, ResNet-18 IDM")
+    print("\n| policy | cameras | in process ms | through the server ms | paired difference ms | "
+          "round trip - server's act ms | overhead / planning |")
+    print("|---|---|---|---|---|---|---|")
+    for policy in ("scripted", "vidar"):
+        for label, size in SIZES.items():
+            local, remote, extra, wire = overhead(policy, size, args.repeats, args.steps)
+            share = f"{wire / local:.1%}" if policy == "vidar" else "-"
+            print(f"| {policy} | {label} | {local * 1000:.2f} | {remote * 1000:.2f} | {extra * 1000:.2f} | "
+                  f"{wire * 1000:.2f} | {share} |", flush=True)
+    print("\n| clients | max_batch | requests/s | median latency s |")
+    print("|---|---|---|---|")
+    for clients in (1, 4, 8):
+        for max_batch in (1, 8):
+            rate, latency = throughput(clients, max_batch, args.requests, args.steps)
+            print(f"| {clients} | {max_batch} | {rate:.2f} | {latency:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
