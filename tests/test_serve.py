@@ -172,6 +172,8 @@ def test_concurrent_vidar_requests_sample_in_one_call_and_get_the_actions_they_g
     for a, b in zip(together, alone):
         np.testing.assert_allclose(a, b, atol=1e-4)
     assert [p.chunk_info()["chosen"] for p in copies[:2]] == [p.chunk_info()["chosen"] for p in copies[2:]]
+    copies[0].act(observations[0], "transfer the cube")  # a served copy keeps only its last plan
+    assert [c["chunk"] for c in copies[0].chunks] == [1] and len(copies[0].imagined_frames()) == 0
 
 
 def test_frames_of_another_size_or_layout_are_resized_to_the_cameras_size():

@@ -10,8 +10,9 @@ ends the episode. A policy whose actions come from imagined video (pi = I o G) m
 Optional hooks: `episode_info()` (a dict the evaluator stores with the episode's results, e.g. the
 chosen candidate and timings of every chunk) and `extra_videos()` ({name: uint8 [T, H, W, 3]}, written
 beside the rollout video, e.g. the first chunk's K candidates). For serving (`vidar serve`, one episode
-stream per connected robot): `fork()` (an independent copy for another robot that shares the models;
-without it the server deep-copies), `chunk_info()` (what the last act() decided: chosen candidate,
+stream per connected robot): `fork()` (an independent copy for another robot that shares the models
+and need not keep per-episode history, since a connection may stay open for days; without it the
+server deep-copies), `chunk_info()` (what the last act() decided: chosen candidate,
 scores, timings, sent with the reply), `chunk_steps` (the usual chunk length, announced to clients) and
 a classmethod `act_batch(policies, observations, instructions)` acting for several copies at once
 (the server batches concurrent requests through it).

@@ -95,6 +95,7 @@ class VidarPolicy:
         self.execute_frames = execute
         self.execute_steps = steps_of(execute, self.fps)
         self.seed = int(seed)
+        self.history = True  # keep every plan, imagined frame and the first candidates (eval's videos, info)
         self.reset(EpisodeContext("", 0))
 
     # --- the policy protocol -------------------------------------------------------------------
@@ -102,6 +103,7 @@ class VidarPolicy:
     def reset(self, context: EpisodeContext) -> None:
         """A new episode: seeds derive from the scene seed, so an episode's candidates are reproducible."""
         self.context = context
+        self.planned = 0
         self.chunks: list[dict[str, Any]] = []
         self._imagined: list[np.ndarray] = []
         self._first_candidates: np.ndarray | None = None
@@ -120,19 +122,24 @@ class VidarPolicy:
     def record(self, plan: Plan) -> np.ndarray:
         """Keep what `plan` decided (episode info, imagined frames) and return the steps to execute."""
         chunk = plan.actions[: self.execute_steps]
-        index = len(self.chunks)
-        self.chunks.append({"chunk": index, "chosen": plan.chosen, "scores": plan.scores, "details": plan.details,
-                            "steps": len(chunk), **{f"{k}_s": round(v, 4) for k, v in plan.timing.items()}})
+        entry = {"chunk": self.planned, "chosen": plan.chosen, "scores": plan.scores, "details": plan.details,
+                 "steps": len(chunk), **{f"{k}_s": round(v, 4) for k, v in plan.timing.items()}}
+        self.planned += 1
+        if not self.history:  # a served copy: only the last plan, so a connection open for days stays small
+            self.chunks = [entry]
+            return chunk
+        self.chunks.append(entry)
         frames = to_uint8_frames(plan.videos[plan.chosen])
         step_frames = np.minimum(np.round(np.arange(len(chunk)) * self.fps / CONTROL_FPS).astype(int), len(frames) - 1)
         self._imagined.extend(frames[step_frames])
-        if index == 0:
+        if entry["chunk"] == 0:
             self._first_candidates = np.stack([to_uint8_frames(video) for video in plan.videos])
         return chunk
 
     def fork(self) -> VidarPolicy:
-        """Another episode stream over the same models (one per robot `vidar serve` answers)."""
+        """Another episode stream over the same models (one per robot `vidar serve` answers), keeping no history."""
         clone = copy.copy(self)
+        clone.history = False
         clone.reset(EpisodeContext("", 0))
         return clone
 
@@ -187,7 +194,7 @@ class VidarPolicy:
 
     def seeds(self) -> list[int]:
         """The K seeds of the next plan: from the scene seed and the chunk index, so episodes reproduce."""
-        return [self.seed + 1000 * self.context.seed + self.candidates * len(self.chunks) + k
+        return [self.seed + 1000 * self.context.seed + self.candidates * self.planned + k
                 for k in range(self.candidates)]
 
     @staticmethod

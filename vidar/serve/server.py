@@ -238,6 +238,10 @@ class PolicyServer:
             self.stats["errors"] += 1
             log.info("vidar serve: client %d: bad request: %s", session.number, error)
             return f"vidar serve: bad request: {error}"
+        except Exception as error:  # a message no check foresaw: an error reply, never a dropped connection
+            self.stats["errors"] += 1
+            log.exception("vidar serve: client %d: unreadable request", session.number)
+            return f"vidar serve: bad request: could not read it ({type(error).__name__}: {error})"
         job = Job(session, request, received, self._loop.create_future())
         await self._queue.put(job)
         closed = asyncio.ensure_future(connection.wait_closed())
