@@ -101,3 +101,11 @@ def test_the_embedded_default_collects_sim_demos_and_evaluates_in_the_sim(compos
     assert cfg.data.generate.kind == "sim" and cfg.data.generate.task == "transfer_cube"
     assert {s.generate.kind for s in cfg.data.mixture} == {"sim"}
     assert cfg.callbacks.aloha_eval._target_ == "vidar.callbacks.AlohaEvalCallback"
+
+
+def test_an_empty_map_override_is_refused_and_null_turns_the_idm_eval_splits_off(run_cli, compose_config, tmp_path):
+    result = run_cli("train", "data=sim", "data.idm_eval={}", f"hydra.run.dir={tmp_path}")
+    assert result.returncode == 2 and "data.idm_eval={} changes nothing" in result.stderr
+    assert "write data.idm_eval=null" in result.stderr and not any(tmp_path.iterdir())
+    assert compose_config("data=sim", "data.idm_eval=null", tiny=False).data.idm_eval is None
+    assert set(compose_config("data=sim", tiny=False).data.idm_eval) == {"clean", "unseen_background", "randomized"}

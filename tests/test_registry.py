@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from vidar import registry
-from vidar.errors import PluginError
+from vidar.errors import ConfigError, PluginError
 
 
 def fake_distribution(site: Path, name: str, entry_points: str, modules: dict[str, str] | None = None) -> None:
@@ -104,7 +104,39 @@ def test_list_check_imports_each_plugin_and_reports_broken_ones(site, capsys):
         [vidar.idms]
         broken_idm = broken_idm_mod:Model
         """, {"broken_idm_mod": "raise RuntimeError('weights folder missing')\n"})
-    assert list_command(["idm", "reranker", "--check"]) == 0
-    rows = {line.split()[1]: line for line in capsys.readouterr().out.splitlines()[1:]}
+    assert list_command(["reranker", "--check"]) == 0  # every reranker loads
+    capsys.readouterr()
+    assert list_command(["idm", "reranker", "--check"]) == 1  # a broken plugin fails a plugin author's CI
+    out, err = capsys.readouterr()
+    rows = {line.split()[1]: line for line in out.splitlines()[1:]}
     assert " ok " in rows["resnet"] and " ok " in rows["midm"] and " ok " in rows["clip"] and " ok " in rows["vlm"]
     assert "broken:" in rows["broken_idm"] and "weights folder missing" in rows["broken_idm"]
+    assert "1 plugin(s) failed to load: idm broken_idm" in err
+
+
+def test_a_bug_inside_a_plugins_constructor_keeps_its_message_and_a_wrong_param_is_named(site):
+    from omegaconf import OmegaConf
+
+    from vidar.builders import create_plugin
+    from vidar.rerank.base import Reranker
+
+    fake_distribution(site, "buggy-vidar-plugin", """
+        [vidar.rerankers]
+        buggy = buggy_mod:Buggy
+        """, {"buggy_mod": (
+        "from vidar.rerank.base import Reranker\n"
+        "class Base(Reranker):\n"
+        "    def __init__(self, weight):\n"
+        "        self.weight = weight\n"
+        "    def rank(self, candidates):\n"
+        "        raise NotImplementedError\n"
+        "class Buggy(Base):\n"
+        "    def __init__(self, scale: float = 1.0):\n"
+        "        super().__init__()  # forgets `weight`: a TypeError that is the plugin's bug\n")})
+    with pytest.raises(PluginError) as info:
+        create_plugin("reranker", OmegaConf.create({"name": "buggy", "params": {"scale": 2.0}}), Reranker)
+    message = str(info.value)
+    assert "buggy-vidar-plugin" in message and "missing 1 required positional argument: 'weight'" in message
+    assert "does not accept" not in message
+    with pytest.raises(ConfigError, match=r"reranker 'buggy' does not accept its params \['colour'\]"):
+        create_plugin("reranker", OmegaConf.create({"name": "buggy", "params": {"colour": 1}}), Reranker)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import logging
 from pathlib import Path
 from typing import Any
@@ -12,7 +13,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from vidar import registry
 from vidar.backbones.base import Backbone
-from vidar.errors import ConfigError, PluginError
+from vidar.errors import ConfigError, PluginError, VidarError
 
 log = logging.getLogger(__name__)
 
@@ -27,10 +28,21 @@ def create_plugin(kind: str, node: DictConfig, interface: type) -> Any:
     if "name" not in node:
         raise ConfigError(f"the {kind} config has no `name`; choose one with {kind}=NAME (see `python -m vidar list`)")
     params = plain(node.get("params")) or {}
+    factory = registry.load(kind, node.name)
     try:
-        obj = registry.create(kind, node.name, **params)
-    except TypeError as exc:
+        inspect.signature(factory).bind(**params)
+    except TypeError as exc:  # only a signature mismatch is the config's fault
         raise ConfigError(f"{kind} '{node.name}' does not accept its params {sorted(params)}: {exc}") from exc
+    except ValueError:  # no signature to check (a builtin): let the call say
+        pass
+    try:
+        obj = factory(**params)
+    except VidarError:
+        raise
+    except Exception as exc:  # a bug or bad value inside the plugin: name it, keep its own message
+        entry = registry.get_entry(kind, node.name)
+        raise PluginError(f"{kind} '{node.name}' from distribution '{entry.distribution}' failed to build: "
+                          f"{type(exc).__name__}: {exc}") from exc
     if not isinstance(obj, interface):
         entry = registry.get_entry(kind, node.name)
         raise PluginError(

@@ -73,7 +73,7 @@ def check_plugin_choices(overrides: Sequence[str]) -> None:
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
     from vidar import paths, registry
-    from vidar.errors import PluginError
+    from vidar.errors import ConfigError, PluginError
 
     try:
         parsed = OverridesParser.create().parse_overrides([o for o in overrides if not o.startswith("-")])
@@ -81,6 +81,9 @@ def check_plugin_choices(overrides: Sequence[str]) -> None:
         return  # Hydra reports malformed overrides itself
     for override in parsed:
         kind = override.key_or_group
+        if not override.is_sweep_override() and override.value() == {} and not override.is_delete():
+            raise ConfigError(f"{kind}={{}} changes nothing (Hydra merges an empty map into the defaults); "
+                              f"write {kind}=null to clear it")
         if override.package is not None:
             continue
         if kind not in registry.GROUPS:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +18,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from safetensors.torch import load_model, save_file, save_model
 
+from vidar.atomic import atomic_path, write_json
 from vidar.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -105,15 +105,14 @@ def save_weights(
     `state` is the module's full state dict when the module itself holds only shards of it (FSDP:
     `trainer.strategy.lightning_module_state_dict()` gathers it); tied weights are stored once either way.
     """
-    tmp = path.with_name(f".{path.name}.tmp")
     metadata = {"vidar": json.dumps(identity, sort_keys=True)}
-    if state is None:
-        save_model(module, str(tmp), metadata=metadata)
-    else:
-        tied = tied_copies(module)
-        save_file({k: v.detach().cpu().contiguous().clone() for k, v in state.items() if k not in tied}, str(tmp),
-                  metadata=metadata)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        if state is None:
+            save_model(module, str(tmp), metadata=metadata)
+        else:
+            tied = tied_copies(module)
+            save_file({k: v.detach().cpu().contiguous().clone() for k, v in state.items() if k not in tied}, str(tmp),
+                      metadata=metadata)
     return path
 
 
@@ -193,6 +192,6 @@ def run_stage(
         save_weights(module, weights, identity, state)
         summary = {"stage": name, "global_step": trainer.global_step, "resumed_from_step": resume_step,
                    "metrics": {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}}
-        (folder / "stage.json").write_text(json.dumps(summary, indent=2))
+        write_json(folder / "stage.json", summary)
     trainer.strategy.barrier("vidar-stage-saved")
     return StageResult(name, folder, weights, resume_step, trainer.global_step, skipped=False)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -10,6 +9,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig
 
+from vidar.atomic import write_json
 from vidar.data.embodiment import get_embodiment
 from vidar.data.hdf5 import list_episodes, read_episode
 from vidar.data.observation import aggregate, build_prompt
@@ -57,7 +57,7 @@ def generate(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
                "scores": None if ranking is None else [float(s) for s in ranking.scores],
                "details": None if ranking is None else ranking.details,
                "chosen": 0 if ranking is None else ranking.best}
-    (run_dir / "generate.json").write_text(json.dumps(summary, indent=2))
+    write_json(run_dir / "generate.json", summary)
     chosen = f"; {cfg.reranker.name} keeps seed {seeds[summary['chosen']]}" if ranking is not None else ""
     print(f"wrote {len(outputs)} videos to {run_dir}{chosen}")
     return summary

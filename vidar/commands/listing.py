@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Sequence
 
 from vidar import registry
@@ -9,7 +10,7 @@ from vidar.errors import ConfigError, VidarError
 
 
 def list_command(args: Sequence[str]) -> int:
-    """Print a table of plugins; `--check` also imports each one and reports whether it loads."""
+    """Print a table of plugins; `--check` also imports each one and exits 1 if any fails to load."""
     check = "--check" in args
     kinds = [a for a in args if not a.startswith("-")] or list(registry.GROUPS)
     for kind in kinds:
@@ -22,6 +23,10 @@ def list_command(args: Sequence[str]) -> int:
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
     for row in rows:
         print("  ".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip())
+    broken = [row for row in rows[1:] if row[2].startswith("broken")]
+    if broken:  # so a plugin author's CI fails on it
+        print(f"{len(broken)} plugin(s) failed to load: {', '.join(f'{r[0]} {r[1]}' for r in broken)}", file=sys.stderr)
+        return 1
     return 0
 
 

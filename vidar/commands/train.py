@@ -13,6 +13,7 @@ from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
 
 from vidar import builders
+from vidar.atomic import write_json
 from vidar.data.datamodule import FrameDataModule, VideoDataModule
 from vidar.data.embodiment import get_embodiment
 from vidar.data.sources import prepare_source, target_source
@@ -150,7 +151,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
                             for r in train_video(cfg, run_dir)]
     if rank_zero_only.rank == 0:  # one writer under DDP
         summary["evaluations"] = evaluations(run_dir)
-        (run_dir / "train_summary.json").write_text(json.dumps(summary, indent=2))
+        write_json(run_dir / "train_summary.json", summary)
         for line in summary["evaluations"]:
             print(f"{line['policy']} on {line['task']}/{line['split']}: success rate {line['success_rate']:.2f} over "
                   f"{line['episodes']} episodes (rollout videos: {line['folder']}/videos)")

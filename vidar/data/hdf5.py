@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import io
 import logging
-import os
 import re
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -14,6 +12,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from vidar.atomic import atomic_path
 from vidar.data.embodiment import get_embodiment
 from vidar.data.episode import Episode
 from vidar.errors import DataError
@@ -32,9 +31,7 @@ def write_episode(path: str | Path, episode: Episode, compress: bool = True) -> 
     path = Path(path)
     episode.validate(str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_path(path, fsync=True) as tmp:
         with h5py.File(tmp, "w") as f:
             f.attrs["sim"] = True
             f.attrs["instruction"] = episode.instruction
@@ -53,12 +50,6 @@ def write_episode(path: str | Path, episode: Episode, compress: bool = True) -> 
             f.create_dataset(QPOS, data=episode.qpos)
             f.create_dataset(QVEL, data=qvel.astype(np.float32))
             f.create_dataset(ACTION, data=episode.action)
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 

@@ -10,6 +10,7 @@ from typing import Any
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from vidar.atomic import write_json
 from vidar.data.embodiment import EmbodimentSpec
 from vidar.idm.base import InverseDynamics
 from vidar.idm.metrics import action_metrics
@@ -49,7 +50,7 @@ def write_idm_summary(
         log.warning("no validation episodes (data.val_episodes=0): the headline of %s is the training split", path)
     summary = {"split": headline, "idm": ident["name"], "params": json.loads(ident["params"]),
                **results[headline], "splits": results}
-    path.write_text(json.dumps(summary, indent=2))
+    write_json(path, summary)
     for name, r in results.items():
         log.info("IDM on %s: accuracy %.3f, L1 %.4f over %d frames", name, r["accuracy"], r["l1"], r["items"])
     return summary

@@ -11,9 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import re
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -21,6 +19,7 @@ from typing import Any
 import h5py
 from tqdm.auto import tqdm
 
+from vidar.atomic import atomic_path, write_json
 from vidar.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
@@ -139,7 +138,7 @@ def collect_episodes(
                 bar.set_postfix(failures=len(failed))
                 log.info("expert failed on %s seed %d; trying seed %d", task, trial, next_seed)
                 if streak >= int(max_attempts):
-                    _write_json(out / SUMMARY, summary(False))
+                    write_json(out / SUMMARY, summary(False))
                     raise DataError(
                         f"the {task} expert failed on {streak} seeds in a row ({trial - streak + 1}..{trial}, "
                         f"split {split}); raise max_attempts or check the scene; {len(seeds)} episodes are in {out}"
@@ -148,12 +147,12 @@ def collect_episodes(
                                                               "frame_stride": int(frame_stride)})
             seeds[index] = trial
             frames_written += episode.num_steps
-            _write_json(out / SUMMARY, summary(False))
+            write_json(out / SUMMARY, summary(False))
             bar.update(1)
     finally:
         bar.close()
     result = summary(True)
-    _write_json(out / SUMMARY, result)
+    write_json(out / SUMMARY, result)
     return result
 
 
@@ -191,21 +190,9 @@ def _write_episode(path: Path, episode: Any, attrs: dict[str, Any]) -> Path:
     """vidar's HDF5 layout plus collection attributes, appearing atomically under `path`."""
     from vidar.data.hdf5 import write_episode
 
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".part")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         write_episode(tmp, episode)
         with h5py.File(tmp, "r+") as f:
             for key, value in attrs.items():
                 f.attrs[key] = value
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
-
-
-def _write_json(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)

@@ -6,9 +6,7 @@ apart from collection seeds (0, 1, ...), so a policy is never judged on its trai
 
 from __future__ import annotations
 
-import json
 import logging
-import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -17,6 +15,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from vidar.atomic import write_json
 from vidar.errors import ConfigError
 from vidar.policies.base import EpisodeContext, Policy, check_chunk
 
@@ -228,10 +227,3 @@ def write_rollout_video(
     return write_mp4(path, executed, fps)
 
 
-def write_json(path: Path, data: dict[str, Any]) -> Path:
-    """Write `data` as indented JSON atomically (temp file, then rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
-    return path

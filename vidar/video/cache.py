@@ -23,7 +23,6 @@ import hashlib
 import json
 import logging
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -33,6 +32,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 from torch import Tensor
 
+from vidar.atomic import atomic_path, write_text
 from vidar.backbones.base import Backbone, TextCondition
 
 log = logging.getLogger(__name__)
@@ -71,7 +71,7 @@ class EncodingCache:
         (self.root / "text").mkdir(parents=True, exist_ok=True)
         about = self.root / "backbone.json"
         if identity is not None and not about.is_file():
-            _atomic_write_text(about, json.dumps({"key": key, **dict(identity)}, indent=2, default=str))
+            write_text(about, json.dumps({"key": key, **dict(identity)}, indent=2, default=str))
         self._text: dict[str, TextCondition] = {}
         self.hits = self.misses = 0
 
@@ -139,18 +139,6 @@ class EncodingCache:
         return tensors[only] if only else tensors
 
     def _write(self, path: Path, tensors: dict[str, Tensor]) -> None:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-        os.close(fd)
-        try:
-            save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, tmp,
+        with atomic_path(path) as tmp:
+            save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp),
                       metadata={"backbone": self.key})
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)

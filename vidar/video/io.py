@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
 import torch
 from torch import Tensor
+
+from vidar.atomic import atomic_path
 
 
 def to_uint8_frames(video: Tensor) -> np.ndarray:
@@ -18,10 +19,8 @@ def to_uint8_frames(video: Tensor) -> np.ndarray:
 
 
 def _atomic(path: Path, write) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    write(tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        write(tmp)
     return path
 
 
