@@ -57,3 +57,33 @@ def test_local_parts_load_in_order_and_a_failing_part_is_named(tmp_path):
         load_local_parts(tmp_path, {**loaders, "tokenizer": broken}, "backbone=x", layout)
     with pytest.raises(ConfigError, match=r"backbone=x needs weights: see the layout for PATH"):
         load_local_parts(None, loaders, "backbone=x", layout)
+
+
+@pytest.mark.parametrize("name", ADAPTERS)
+def test_bf16_keeps_float32_master_weights_and_timesteps_so_a_small_step_changes_the_weights(name):
+    cls, frozen, (frames, height, width) = ADAPTERS[name]
+    torch.manual_seed(0)
+    backbone = cls(preset="tiny", dtype="bfloat16")
+    assert all(p.dtype == torch.float32 for p in backbone.transformer.parameters())
+    encoders = [getattr(backbone, part) for part in frozen if part.startswith("text_encoder")]
+    assert all(p.dtype == torch.bfloat16 for encoder in encoders for p in encoder.parameters())
+    seen = []
+    hook = backbone.transformer.register_forward_pre_hook(lambda m, args: seen.append(args[1].dtype))
+    # twice as wide: torch 2.14's bf16 CPU convolutions go wrong on 1-pixel-wide outputs (bench/check_bf16_conv.py)
+    video = torch.rand(1, frames, 3, height, 2 * width) * 2 - 1
+    with torch.no_grad():
+        x1 = backbone.encode(video)
+        text = backbone.encode_text(["pick up the cube"])
+    t = torch.full((1, x1.shape[2]), 0.3)
+    t[:, 0] = 1.0
+    before = [p.detach().clone() for p in backbone.transformer.parameters()]
+    optimizer = torch.optim.AdamW(backbone.trainable_parameters(), lr=2e-5, weight_decay=0.0)
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # what trainer.precision=bf16-mixed does
+        loss = (backbone.velocity(torch.randn_like(x1), t, text).float() - x1).pow(2).mean()
+    loss.backward()
+    optimizer.step()
+    hook.remove()
+    assert seen == [torch.float32]  # timesteps reach the transformer in float32
+    moved = [(a != p.detach()).float().mean().item() for a, p in zip(before, backbone.transformer.parameters())
+             if p.grad is not None and p.grad.abs().sum() > 0]
+    assert moved and sum(moved) / len(moved) > 0.9  # a 2e-5 step moves float32 weights; in bf16 it rounds away

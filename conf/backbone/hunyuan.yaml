@@ -12,7 +12,8 @@ params:
   pretrained: ${backbone.pretrained}
   gradient_checkpointing: false
   max_text_tokens: null        # null: 256 for i2v_13b (diffusers' HunyuanVideo default), 128 for tiny
-  dtype: float32               # transformer / text encoder weights: float32, bfloat16 or float16
+  dtype: float32               # frozen text encoders: float32, bfloat16 or float16 (the trained transformer keeps
+                               # float32 master weights; compute in bf16 with trainer.precision=bf16-mixed)
   embedded_guidance: 6.0       # the distilled transformer's embedded guidance (diffusers' I2V example value)
 optim:                         # the paper's HunyuanVideo fine-tuning values (pre-training: lr 1e-4)
   lr: 5.0e-5

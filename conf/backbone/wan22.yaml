@@ -11,7 +11,8 @@ params:
   pretrained: ${backbone.pretrained}
   gradient_checkpointing: false
   max_text_tokens: null        # null: 512 for ti2v_5b (diffusers' Wan2.2 default), 64 for tiny
-  dtype: float32               # transformer / text encoder weights: float32, bfloat16 or float16
+  dtype: float32               # frozen text encoders: float32, bfloat16 or float16 (the trained transformer keeps
+                               # float32 master weights; compute in bf16 with trainer.precision=bf16-mixed)
 optim:                         # the paper's Wan2.2 fine-tuning values
   lr: 2.0e-5
   warmup_steps: 200

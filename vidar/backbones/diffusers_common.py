@@ -163,18 +163,26 @@ class DiffusersBackbone(Backbone):
 
     @classmethod
     def weights_dtype(cls, preset: str, dtype: str) -> torch.dtype:
-        """The torch dtype named by backbone.params.dtype; an unknown preset or dtype is a ConfigError."""
+        """The frozen text encoders' dtype, named by backbone.params.dtype; unknown preset or dtype: ConfigError.
+
+        The trainable transformer always keeps float32 master weights (bf16 / fp16 compute comes from the
+        trainer's `precision`, autocast): AdamW's updates at lr 2e-5 would round away in bf16 weights.
+        """
         if preset not in cls.presets:
             raise ConfigError(f"backbone.preset must be one of {', '.join(cls.presets)}, got {preset!r}")
         if dtype not in DTYPES:
             raise ConfigError(f"backbone.params.dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
         return DTYPES[dtype]
 
-    def freeze(self, gradient_checkpointing: bool) -> None:
-        """Frozen parts: no gradients, eval mode; optionally recompute the transformer's blocks in backward."""
+    def freeze(self, gradient_checkpointing: bool, dtype: torch.dtype = torch.float32) -> None:
+        """Frozen parts: no gradients, eval mode, text encoders in `dtype` (VAEs stay float32, as diffusers keeps
+        them); the transformer in float32 (master weights); optionally recompute its blocks in backward."""
+        self.transformer.to(torch.float32)
         for name in self.frozen_parts:
             getattr(self, name).requires_grad_(False)
             getattr(self, name).eval()
+            if name.startswith("text_encoder"):
+                getattr(self, name).to(dtype)
         if gradient_checkpointing:
             self.transformer.enable_gradient_checkpointing()
 

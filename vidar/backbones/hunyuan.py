@@ -138,7 +138,7 @@ def layout_help(folder: Any) -> str:
 def pretrained_components(folder: str | Path | None, dtype: torch.dtype) -> Parts:
     """Load the six parts of a local diffusers-format folder, offline; a missing part is a ConfigError."""
     loaders = {
-        "transformer": lambda path: load_diffusers_model(HunyuanVideoTransformer3DModel, path, dtype),
+        "transformer": lambda path: load_diffusers_model(HunyuanVideoTransformer3DModel, path, torch.float32),
         # kept in float32, like wan22's VAE
         "vae": lambda path: AutoencoderKLHunyuanVideo.from_pretrained(path, torch_dtype=torch.float32,
                                                                       local_files_only=True),
@@ -182,7 +182,7 @@ class HunyuanBackbone(DiffusersBackbone):
         if preset == "i2v_13b" and self.crop_start != DEFAULT_PROMPT_TEMPLATE["crop_start"]:
             log.warning("the tokenizer puts the prompt at token %d, diffusers' template says %d", self.crop_start,
                         DEFAULT_PROMPT_TEMPLATE["crop_start"])
-        self.freeze(gradient_checkpointing)
+        self.freeze(gradient_checkpointing, weights_dtype)
         log.info("hunyuan preset=%s: %.1fM trainable transformer parameters, %d-channel latents", preset,
                  sum(p.numel() for p in self.transformer.parameters()) / 1e6, self.vae.config.latent_channels)
 
@@ -267,14 +267,14 @@ class HunyuanBackbone(DiffusersBackbone):
     def transformer_output(self, x_t: Tensor, t: Tensor, text: TextCondition) -> Tensor:
         """The raw diffusers prediction (noise - data) for our x_t and per-frame times t."""
         dtype = self.transformer.dtype
-        timestep = self.diffusers_timestep(t)
+        timestep = self.diffusers_timestep(t).float()  # float32: bf16 steps are 4 apart near 1000
         if text.pooled is None:
             raise ValueError("backbone=hunyuan needs the pooled CLIP vector of its own encode_text (TextCondition.pooled)")
         guidance = None
         if self.transformer.config.guidance_embeds:  # diffusers passes the guidance scale x 1000
-            guidance = torch.full_like(timestep, self.embedded_guidance * 1000.0).to(dtype)
+            guidance = torch.full_like(timestep, self.embedded_guidance * 1000.0)
         context = (text.tokens * text.mask[..., None]).to(dtype)
-        return self.transformer(x_t.to(dtype), timestep.to(dtype), context, text.mask.to(dtype),
+        return self.transformer(x_t.to(dtype), timestep, context, text.mask.to(dtype),
                                 text.pooled.to(dtype), guidance, return_dict=False)[0]
 
     def velocity(self, x_t: Tensor, t: Tensor, text: TextCondition) -> Tensor:

@@ -94,7 +94,7 @@ def pretrained_components(
 ) -> tuple[WanTransformer3DModel, AutoencoderKLWan, UMT5EncoderModel, PreTrainedTokenizerBase]:
     """Load the four parts of a local diffusers-format folder, offline; a missing part is a ConfigError."""
     loaders = {
-        "transformer": lambda path: load_diffusers_model(WanTransformer3DModel, path, dtype),
+        "transformer": lambda path: load_diffusers_model(WanTransformer3DModel, path, torch.float32),  # master weights
         # diffusers' pipelines keep the Wan VAE in float32
         "vae": lambda path: AutoencoderKLWan.from_pretrained(path, torch_dtype=torch.float32, local_files_only=True),
         "text_encoder": lambda path: UMT5EncoderModel.from_pretrained(path, dtype=dtype, local_files_only=True),
@@ -134,7 +134,7 @@ class Wan22Backbone(DiffusersBackbone):
         self.max_text_tokens = int(max_text_tokens or MAX_TEXT_TOKENS[preset])
         self.temporal_stride = int(self.vae.config.scale_factor_temporal)
         self.spatial_stride = int(self.vae.config.scale_factor_spatial)
-        self.freeze(gradient_checkpointing)
+        self.freeze(gradient_checkpointing, weights_dtype)
         channels = self.vae.config.z_dim
         self.register_buffer("latents_mean", torch.tensor(self.vae.config.latents_mean).view(1, channels, 1, 1, 1),
                              persistent=False)
@@ -199,9 +199,9 @@ class Wan22Backbone(DiffusersBackbone):
     def transformer_output(self, x_t: Tensor, t: Tensor, text: TextCondition) -> Tensor:
         """The raw diffusers prediction (noise - data) for our x_t and per-frame times t."""
         dtype = self.transformer.dtype
-        timestep = self.diffusers_timesteps(t, x_t.shape)
+        timestep = self.diffusers_timesteps(t, x_t.shape).float()  # float32: bf16 steps are 4 apart near 1000
         context = (text.tokens * text.mask[..., None]).to(dtype)
-        return self.transformer(x_t.to(dtype), timestep.to(dtype), context, return_dict=False)[0]
+        return self.transformer(x_t.to(dtype), timestep, context, return_dict=False)[0]
 
     def velocity(self, x_t: Tensor, t: Tensor, text: TextCondition) -> Tensor:
         """v = x_1 - x_0 from Wan's noise - data prediction; t is [B, T'], 1 on the clean first frame."""
