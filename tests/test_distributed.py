@@ -4,9 +4,11 @@ import hashlib
 import importlib.util
 import json
 import os
+import time
 from pathlib import Path
 
 import lightning as L
+from lightning.pytorch.strategies import FSDPStrategy
 import pytest
 from hydra import compose, initialize_config_dir
 
@@ -123,3 +125,122 @@ def test_two_job_multirun_through_the_local_submitit_launcher(run_cli, tmp_path)
         assert json.loads((tmp_path / job / "video/finetune/stage.json").read_text())["global_step"] == 2
         assert f"timestep_shift: {shift}" in (tmp_path / job / "config.yaml").read_text()
     assert list((tmp_path / ".submitit").iterdir())  # the jobs went through submitit
+
+
+class CPUFSDPStrategy(FSDPStrategy):
+    """Lightning's FSDPStrategy on CPUs with gloo, for these tests: Lightning and torch both insist on a GPU."""
+
+    def _setup_model(self, model):
+        from unittest import mock
+
+        import torch
+        from torch.distributed.fsdp import FullyShardedDataParallel
+
+        original = FullyShardedDataParallel.__init__
+
+        def on_cpu(fsdp, *args, device_id=None, **kwargs):
+            original(fsdp, *args, device_id=torch.device("cpu") if device_id is None else device_id, **kwargs)
+
+        with mock.patch.object(FullyShardedDataParallel, "__init__", on_cpu):
+            return super()._setup_model(model)
+
+
+CPU_FSDP = ["trainer=fsdp", "trainer.accelerator=cpu", "trainer.devices=2", "trainer.precision=32-true",
+            "trainer.strategy.process_group_backend=gloo", "trainer.strategy._target_=test_distributed.CPUFSDPStrategy"]
+TESTS_ON_PATH = {"PYTHONPATH": os.pathsep.join(filter(None, [str(TESTS), os.environ.get("PYTHONPATH")]))}
+
+
+def test_fsdp_with_validation_samples_and_the_sim_evaluation_finishes_with_the_same_sample_each_run(run_cli, tmp_path):
+    """Validation sampling and the simulator evaluation run forward passes of sharded blocks: every rank must join."""
+    from conftest import TINY
+
+    small = ["callbacks=sim_eval", "callbacks.aloha_eval.episodes=1", "callbacks.aloha_eval.max_steps=20",
+             "callbacks.aloha_eval.camera_height=24", "callbacks.aloha_eval.camera_width=32",
+             "callbacks.aloha_eval.policy_factory.policy.candidates=2", "callbacks.aloha_eval.policy_factory.policy.steps=1",
+             "trainer.val_check_interval=2"]  # both video stages: the second starts from a fresh, unsharded model
+    idm = run_cli("train", *TINY, *small, *CPU_FSDP, "target=idm", f"hydra.run.dir={tmp_path / 'idm'}", timeout=300,
+                  env=TESTS_ON_PATH)
+    assert idm.returncode == 0, idm.stderr[-3000:]
+    assert "ReplayPolicy on transfer_cube/clean" in idm.stdout and (tmp_path / "idm/idm/metrics.json").is_file()
+    for run in ("a", "b"):
+        video = run_cli("train", *TINY, *small, *CPU_FSDP, "target=video", f"callbacks.aloha_eval.idm_run={tmp_path / 'idm'}",
+                        f"hydra.run.dir={tmp_path / run}", timeout=300, env=TESTS_ON_PATH)
+        assert video.returncode == 0, video.stderr[-3000:]
+        assert "VidarPolicy on transfer_cube/clean" in video.stdout
+    samples = [sorted((tmp_path / run / "video/finetune/samples").glob("*.png")) for run in ("a", "b")]
+    assert samples[0] and [p.name for p in samples[0]] == [p.name for p in samples[1]]
+    assert all(a.read_bytes() == b.read_bytes() for a, b in zip(*samples))
+    assert json.loads(next((tmp_path / "b/video/finetune/eval").glob("step_*/results.json")).read_text())["episodes"] == 1
+
+
+def test_a_stage_resumes_from_an_fsdp_sharded_checkpoint_folder(run_cli, tmp_path):
+    from conftest import TINY
+
+    args = [*TINY, *CPU_FSDP, "target=video", "stage=[finetune]", "trainer.strategy.state_dict_type=sharded",
+            "callbacks.checkpoint.every_n_train_steps=1", "trainer.limit_val_batches=0", f"hydra.run.dir={tmp_path}"]
+    first = run_cli("train", *args, timeout=300, env=TESTS_ON_PATH)
+    assert first.returncode == 0, first.stderr[-3000:]
+    stage = tmp_path / "video/finetune"
+    assert (stage / "checkpoints/last.ckpt").is_dir() and (stage / "checkpoints/last.ckpt/meta.pt").is_file()
+    (stage / "weights.safetensors").unlink()  # as if the stage had been stopped after step 2
+    (stage / "stage.json").unlink()
+    resumed = run_cli("train", *args, "trainer.max_steps=4", timeout=300, env=TESTS_ON_PATH)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    summary = json.loads((stage / "stage.json").read_text())
+    assert summary["resumed_from_step"] == 2 and summary["global_step"] == 4
+
+
+def _rank_encodes(rank: int, port: int, folder: str, prompts: list[str], counts) -> None:
+    """One rank of the encoding-cache test: an encoder that, like a sharded block, needs every rank in each call."""
+    from datetime import timedelta
+
+    import torch
+    import torch.distributed as dist
+
+    from vidar.backbones.base import TextCondition
+    from vidar.video.cache import EncodingCache
+
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=2,
+                            timeout=timedelta(seconds=20))
+
+    class Gathering(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.weight = torch.nn.Parameter(torch.zeros(1))
+
+        def encode_text(self, batch):
+            dist.all_reduce(torch.zeros(1))  # an FSDP unit's all-gather: blocks until every rank calls it
+            counts[rank] += 1
+            return TextCondition(torch.ones(len(batch), 3, 4), torch.ones(len(batch), 3, dtype=torch.bool))
+
+    def most(calls: int) -> int:
+        value = torch.tensor([calls])
+        dist.all_reduce(value, op=dist.ReduceOp.MAX)
+        return int(value)
+
+    cache = EncodingCache(folder, key=f"rank{rank}")
+    text = cache.text(Gathering(), prompts, agree=most)
+    assert text.tokens.shape == (len(prompts), 3, 4)
+    dist.destroy_process_group()
+
+
+def test_ranks_with_different_prompts_make_the_same_number_of_encoder_calls(tmp_path):
+    import socket
+
+    import torch.multiprocessing as mp
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    counts = mp.get_context("spawn").Array("i", 2)
+    prompts = [["pick the cube", "place the cube", "pick the cube", "open the gripper"], ["pick the cube"]]
+    context = mp.start_processes(_run_rank, args=(port, str(tmp_path), prompts, counts), nprocs=2, join=False,
+                                 start_method="spawn")
+    deadline = time.monotonic() + 120  # a rank stuck in a collective fails at gloo's 20 s timeout instead
+    while not context.join(timeout=10):  # True once every rank exited cleanly; raises if one failed
+        assert time.monotonic() < deadline, "the ranks did not finish"
+    assert list(counts) == [3, 3]  # rank 1 knew one prompt and made two throwaway calls to keep step
+
+
+def _run_rank(rank, port, folder, prompts, counts):
+    _rank_encodes(rank, port, folder, prompts[rank], counts)

@@ -20,6 +20,7 @@ from safetensors.torch import load_model, save_file, save_model
 
 from vidar.atomic import atomic_path, write_json
 from vidar.errors import ConfigError
+from vidar.training.distributed import sharded
 
 log = logging.getLogger(__name__)
 
@@ -77,17 +78,35 @@ class StampIdentity(L.Callback):
         checkpoint[IDENTITY_KEY] = self.identity
 
 
+def checkpoint_metadata(path: Path) -> dict:
+    """What a Lightning checkpoint holds besides tensors: a file, or the folder a sharded strategy writes.
+
+    FSDP's sharded checkpoints keep it in `<folder>/meta.pt`, DeepSpeed's in
+    `<folder>/<tag>/mp_rank_00_model_states.pt` (with the module's weights, loaded here only as tensors).
+    """
+    if path.is_dir():
+        candidates = [path / "meta.pt", *sorted(path.glob("*/mp_rank_00_model_states.pt")),
+                      *sorted(path.glob("*/zero_pp_rank_0_mp_rank_00_model_states.pt"))]
+        found = next((c for c in candidates if c.is_file()), None)
+        if found is None:
+            raise ConfigError(f"{path} is a folder but neither an FSDP sharded checkpoint (meta.pt) nor a DeepSpeed "
+                              "one (<tag>/mp_rank_00_model_states.pt); move it away to restart the stage")
+        path = found
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception as exc:  # truncated or not a checkpoint at all
+        raise ConfigError(f"{path} is not a readable Lightning checkpoint ({exc}); move it away to restart "
+                          "the stage from its beginning") from exc
+
+
 def check_checkpoint(path: Path, identity: dict[str, str]) -> int:
     """The global step of a Lightning checkpoint of this stage; a checkpoint of another model is a ConfigError.
 
     Resuming a run folder with another backbone (or IDM, or their params) would otherwise fail deep in
-    `load_state_dict` with a list of key names, or, for same-shaped models, load silently.
+    `load_state_dict` with a list of key names, or, for same-shaped models, load silently. Sharded
+    checkpoints (folders) are read through their metadata file; Lightning loads them itself.
     """
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-    except Exception as exc:  # truncated or not a checkpoint at all
-        raise ConfigError(f"{path} is not a readable Lightning checkpoint ({exc}); move it away to restart "
-                          "the stage from its beginning") from exc
+    checkpoint = checkpoint_metadata(path)
     stored = checkpoint.get(IDENTITY_KEY)
     if stored is not None and not same_model(stored, identity):
         raise ConfigError(
@@ -129,11 +148,25 @@ def tied_copies(module: torch.nn.Module) -> set[str]:
 
 
 def full_state_dict(trainer: L.Trainer) -> dict[str, torch.Tensor] | None:
-    """The gathered state dict under a sharding strategy (a collective: every rank calls it), else None."""
+    """The gathered state dict under a sharding strategy (a collective: every rank calls it), else None.
+
+    FSDP: the full state dict on rank 0, whatever `state_dict_type` the checkpoints use. ZeRO-3: every parameter gathered with DeepSpeed's
+    `GatheredParameters` (verified on paper only: DeepSpeed is not installed where the tests run).
+    """
     from lightning.pytorch.strategies import FSDPStrategy
 
-    if isinstance(trainer.strategy, FSDPStrategy):
-        return trainer.strategy.lightning_module_state_dict()
+    if isinstance(trainer.strategy, FSDPStrategy):  # full weights even when checkpoints are sharded
+        from torch.distributed.fsdp import FullStateDictConfig, FullyShardedDataParallel, StateDictType
+
+        config = FullStateDictConfig(offload_to_cpu=True, rank0_only=True)
+        with FullyShardedDataParallel.state_dict_type(trainer.model, StateDictType.FULL_STATE_DICT, config):
+            return trainer.model.state_dict()
+    if sharded(trainer):
+        import deepspeed
+
+        module = trainer.lightning_module
+        with deepspeed.zero.GatheredParameters(list(module.parameters()), modifier_rank=None):
+            return {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
     return None
 
 
@@ -186,7 +219,12 @@ def run_stage(
     if trainer.interrupted:
         raise KeyboardInterrupt(f"stage {name} was interrupted; rerun the same command to resume from {last}")
     if trainer.limit_val_batches != 0 and not validated_at_end(trainer):  # the stage's final samples and loss
-        trainer.validate(module, datamodule=datamodule, verbose=False)
+        if sharded(trainer):  # Lightning's FSDP does not unshard for a trainer.validate() after fit
+            log.warning("stage %s: no final validation under %s; its last samples are from the last periodic "
+                        "validation (choose trainer.val_check_interval dividing the stage's steps)", name,
+                        type(trainer.strategy).__name__)
+        else:
+            trainer.validate(module, datamodule=datamodule, verbose=False)
     state = full_state_dict(trainer)  # FSDP: every rank takes part in gathering the full weights
     if trainer.is_global_zero:  # one writer under DDP; the other ranks wait until the weights exist
         save_weights(module, weights, identity, state)

@@ -22,6 +22,7 @@ from vidar.errors import ConfigError
 from vidar.policies.base import Policy
 from vidar.policies.replay import ReplayPolicy
 from vidar.sim.evaluate import EVAL_SEED, check_task_split, evaluate_policy
+from vidar.training.distributed import in_every_rank_forward, sharded
 
 log = logging.getLogger(__name__)
 
@@ -167,11 +168,20 @@ class AlohaEvalCallback(L.Callback):
             self.run(trainer, pl_module)
 
     def run(self, trainer: L.Trainer, pl_module: L.LightningModule, epoch: int | None = None) -> dict[str, Any] | None:
-        """One evaluation of the module as it is now; returns the results (None when idle or not rank 0)."""
-        if trainer.sanity_checking or not trainer.is_global_zero:
+        """One evaluation of the module as it is now; returns the results (None when idle or not rank 0).
+
+        Under a sharded strategy (FSDP, ZeRO-3) every rank runs the same seeded rollouts, so that each takes
+        part in the forward passes of the shards it holds; rank 0 alone writes and logs them.
+        """
+        if trainer.sanity_checking or not (trainer.is_global_zero or sharded(trainer)):
             return None
         if Path(trainer.default_root_dir).name in self.skip_stages:
             return None
+        results = in_every_rank_forward(trainer, lambda: self._evaluate(trainer, pl_module, epoch))
+        self._evaluated_step = trainer.global_step  # on every rank, so they agree on the next evaluation
+        return results if trainer.is_global_zero else None
+
+    def _evaluate(self, trainer: L.Trainer, pl_module: L.LightningModule, epoch: int | None) -> dict[str, Any] | None:
         epoch = trainer.current_epoch if epoch is None else epoch
         policy = self.policy_factory(pl_module)
         if policy is None:
@@ -180,14 +190,17 @@ class AlohaEvalCallback(L.Callback):
                 self._idle_noted = True
             return None
         out = Path(trainer.default_root_dir) / "eval" / f"step_{trainer.global_step:06d}"
+        writer = trainer.is_global_zero
         was_training = pl_module.training
         pl_module.eval()
         try:
             with torch.no_grad():
-                results = evaluate_policy(policy, out_dir=out, progress=False,
+                results = evaluate_policy(policy, out_dir=out if writer else None, progress=False,
                                           policy_name=type(policy).__name__, **self.settings)
         finally:
             pl_module.train(was_training)
+        if not writer:
+            return results
         metrics = {"eval/success_rate": results["success_rate"],
                    **{f"eval/stage_{k}": v for k, v in results["stage_rates"].items()}}
         for logger in trainer.loggers:

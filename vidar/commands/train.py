@@ -19,8 +19,8 @@ from vidar.data.embodiment import get_embodiment
 from vidar.data.sources import prepare_source, target_source
 from vidar.errors import ConfigError
 from vidar.runs import identity, video_module
-from vidar.stages import RUN_CONFIG, StageResult, run_stage
-from vidar.training.distributed import require_strategy
+from vidar.stages import RUN_CONFIG, StageResult, load_weights, run_stage
+from vidar.training.distributed import require_strategy, shards_parameters
 from vidar.video.cache import EncodingCache, backbone_key
 
 log = logging.getLogger(__name__)
@@ -75,9 +75,14 @@ def train_video(cfg: DictConfig, run_dir: Path) -> list[StageResult]:
     if not stages:
         raise ConfigError("no training stage configured; choose some with stage=[pretrain,finetune]")
     backbone = builders.build_backbone(cfg.backbone)
+    fresh_each_stage = shards_parameters(cfg.trainer.get("strategy"))
     results = []
     for name, stage in stages.items():
+        if fresh_each_stage and results:  # FSDP / ZeRO-3 left the last stage's model sharded in place
+            backbone = builders.build_backbone(cfg.backbone)
         module = video_module(cfg, backbone, stage, encoding_cache(cfg, backbone))
+        if fresh_each_stage and results:
+            load_weights(module, results[-1].weights, identity(cfg.backbone))
         datamodule = video_datamodule(stage_sources(name, stage, cfg.data), cfg)
         results.append(run_stage(
             name, module, datamodule, run_dir / "video" / name,
@@ -116,6 +121,9 @@ def train_idm(cfg: DictConfig, run_dir: Path) -> StageResult:
         identity(cfg.idm),
     )
     if rank_zero_only.rank == 0:
+        if shards_parameters(cfg.trainer.get("strategy")):  # the trained copy is left sharded: read the weights
+            model = builders.build_idm(cfg.idm)
+            load_weights(IDMModule(model), result.weights, identity(cfg.idm))
         write_idm_summary(model, datamodule.split_datasets(), spec, result.folder / "metrics.json",
                           identity(cfg.idm), batch_size=datamodule.batch_size)
     return result

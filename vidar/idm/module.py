@@ -16,6 +16,7 @@ from vidar.errors import ConfigError
 from vidar.idm.base import IDMOutput, InverseDynamics
 from vidar.idm.metrics import action_metrics
 from vidar.training.checks import require_finite_loss
+from vidar.training.distributed import clip_gradients
 from vidar.training.schedules import warmup_cosine
 
 log = logging.getLogger(__name__)
@@ -134,6 +135,9 @@ class IDMModule(L.LightningModule):
         """Real-unit actions [B, A] for a batch dict (its `frame`) or a frame tensor."""
         frames = batch["frame"] if isinstance(batch, dict) else batch
         return self.model.normalizer.denormalize(self.model(frames).actions)
+
+    def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None) -> None:
+        clip_gradients(self, optimizer, gradient_clip_val, gradient_clip_algorithm)
 
     def configure_optimizers(self) -> dict[str, Any]:
         """AdamW with per-step linear warm-up, then cosine decay to 0 at the known total step count."""

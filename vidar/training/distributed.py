@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import importlib.util
 import logging
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 from hydra.utils import instantiate
 from torch import nn
@@ -18,6 +19,7 @@ from torch import nn
 from vidar.errors import ConfigError
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 NO_SPLIT_MODULES = "no_split_modules"
 
@@ -49,3 +51,61 @@ def build_strategy(node: dict[str, Any], model: nn.Module | None) -> Any:
         else:
             log.info("trainer.strategy.%s: %s", key, ", ".join(sorted(c.__name__ for c in blocks[key])))
     return instantiate({**node, "_partial_": True})(**blocks)
+
+
+def shards_parameters(strategy: Any) -> bool:
+    """Whether a `trainer.strategy` node (before any trainer exists) shards parameters: FSDP or ZeRO-3.
+
+    Such a strategy wraps the model's blocks in place and leaves them sharded after `fit`, so a model is
+    trained under it once: the next stage (or any later use) starts from a fresh model and the saved weights.
+    """
+    target = str(strategy.get("_target_", "")) if hasattr(strategy, "get") else ""
+    return target.endswith("FSDPStrategy") or (target.endswith("DeepSpeedStrategy") and strategy.get("stage") == 3)
+
+
+def sharded(trainer: Any) -> bool:
+    """Whether ranks hold parameter shards, so every rank must take part in each forward pass (FSDP, ZeRO-3)."""
+    from lightning.pytorch.strategies import DeepSpeedStrategy, FSDPStrategy
+
+    strategy = trainer.strategy
+    return isinstance(strategy, FSDPStrategy) or (isinstance(strategy, DeepSpeedStrategy)
+                                                  and bool(getattr(strategy, "zero_stage_3", False)))
+
+
+def clip_gradients(module: Any, optimizer: Any, value: float | None, algorithm: str | None) -> None:
+    """Lightning's gradient clipping; under FSDP through FSDP's own `clip_grad_norm_` (Lightning refuses it there)."""
+    from lightning.pytorch.strategies import FSDPStrategy
+
+    if value and isinstance(module.trainer.strategy, FSDPStrategy):
+        if algorithm not in (None, "norm"):
+            raise ConfigError(f"trainer.gradient_clip_algorithm={algorithm} is not supported with trainer=fsdp; use norm")
+        module.trainer.model.clip_grad_norm_(float(value))  # a collective over the shards: every rank calls it
+        return
+    module.clip_gradients(optimizer, gradient_clip_val=value, gradient_clip_algorithm=algorithm)
+
+
+
+def in_every_rank_forward(trainer: Any, work: Callable[[], T]) -> T:
+    """`work()` on every rank, where sharded weights can be used outside a training or validation step.
+
+    FSDP gathers its root unit's parameters only inside the root's forward (Lightning runs training and
+    validation steps there), so under FSDP `work` runs as the root's forward; the inner units (the
+    backbone's blocks) gather theirs as they run, which is why every rank must do the same work. ZeRO-3
+    gathers in each module's own forward, so `work` runs as it is.
+    """
+    from lightning.pytorch.strategies import FSDPStrategy
+
+    if not isinstance(trainer.strategy, FSDPStrategy):
+        return work()
+    module = trainer.lightning_module
+    forward = module.forward
+
+    def as_forward(*_: Any, **__: Any) -> T:
+        module.forward = forward
+        return work()
+
+    module.forward = as_forward
+    try:
+        return trainer.model()
+    finally:
+        module.forward = forward

@@ -14,6 +14,10 @@ entry. Each file also records the backbone key it was made with, and is checked 
 are safetensors files written atomically (temp file, then rename), so ranks and interrupted runs
 never leave half a file. A missing or unreadable entry is recomputed and rewritten.
 
+Under sharded training (FSDP, ZeRO-3) the encoders' blocks are shards every rank must gather together,
+but ranks miss different entries; `agree` makes every rank call the encoder as often as the rank that
+misses most (the extra calls are thrown away).
+
 Layout: `<dir>/<backbone key>/{backbone.json, latents/<key>.safetensors, text/<key>.safetensors}`.
 """
 
@@ -23,7 +27,7 @@ import hashlib
 import json
 import logging
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +65,9 @@ def backbone_key(node: Mapping[str, Any]) -> str:
     return _digest(json.dumps(identity, sort_keys=True, default=str))
 
 
+Agree = Callable[[int], int]  # a rank's number of encoder calls -> the most any rank makes
+
+
 class EncodingCache:
     """Latents and text embeddings of one backbone (identified by `key`, see `backbone_key`) under `folder`."""
 
@@ -77,8 +84,13 @@ class EncodingCache:
 
     # --- latents --------------------------------------------------------------------------------
 
-    def latents(self, backbone: Backbone, video: Tensor, clip_keys: Sequence[str]) -> Tensor:
-        """backbone.encode(video) [B, C, T', h, w], reading cached clips and encoding (then storing) the rest."""
+    def latents(self, backbone: Backbone, video: Tensor, clip_keys: Sequence[str],
+                agree: Agree | None = None) -> Tensor:
+        """backbone.encode(video) [B, C, T', h, w], reading cached clips and encoding (then storing) the rest.
+
+        `agree(n)` is the most encoder calls any rank makes (sharded training, see the module docstring):
+        a rank that needs fewer makes the rest on a throwaway clip, so every rank joins each gather.
+        """
         if len(clip_keys) != video.shape[0]:
             raise ValueError(f"{len(clip_keys)} clip keys for a batch of {video.shape[0]} clips")
         paths = [self.root / "latents" / f"{_digest(self.key, k, str(tuple(video.shape[1:])))}.safetensors"
@@ -87,32 +99,42 @@ class EncodingCache:
         todo = [i for i, t in enumerate(found) if t is None]
         self.hits += len(paths) - len(todo)
         self.misses += len(todo)
+        calls = agree(int(bool(todo))) if agree is not None else int(bool(todo))
         if todo:
             fresh = backbone.encode(video[todo])
             for i, latent in zip(todo, fresh):
                 self._write(paths[i], {"latents": latent})
                 found[i] = latent
+        elif calls:
+            backbone.encode(video[:1])  # keeps step with a rank that missed
         return torch.stack([t.to(device=video.device, dtype=video.dtype) for t in found])
 
     # --- text ------------------------------------------------------------------------------------
 
-    def text(self, backbone: Backbone, prompts: Sequence[str]) -> TextCondition:
-        """backbone.encode_text(prompts), each prompt's embedding read from memory or disk when known."""
+    def text(self, backbone: Backbone, prompts: Sequence[str], agree: Agree | None = None) -> TextCondition:
+        """backbone.encode_text(prompts), each prompt's embedding read from memory or disk when known.
+
+        `agree` as for `latents`: ranks with fewer unknown prompts encode the empty prompt until they have
+        made as many encoder calls as the rank with the most.
+        """
         device = next(backbone.parameters()).device
         unknown = [p for p in dict.fromkeys(prompts) if p not in self._text]
+        paths = {p: self.root / "text" / f"{_digest(self.key, p)}.safetensors" for p in unknown}
+        stored = {p: self._read(paths[p], None) for p in unknown}
+        missing = [p for p in unknown if stored[p] is None]
+        calls = agree(len(missing)) if agree is not None else len(missing)
+        for prompt in missing:
+            condition = backbone.encode_text([prompt])
+            stored[prompt] = {"tokens": condition.tokens[0], "mask": condition.mask[0]}
+            if condition.pooled is not None:
+                stored[prompt]["pooled"] = condition.pooled[0]
+            self._write(paths[prompt], stored[prompt])
+        for _ in range(calls - len(missing)):
+            backbone.encode_text([""])  # keeps step with a rank that has more prompts to encode
+        self.misses += len(missing)
+        self.hits += len(unknown) - len(missing)
         for prompt in unknown:
-            path = self.root / "text" / f"{_digest(self.key, prompt)}.safetensors"
-            stored = self._read(path, None)
-            if stored is None:
-                condition = backbone.encode_text([prompt])
-                tensors = {"tokens": condition.tokens[0], "mask": condition.mask[0]}
-                if condition.pooled is not None:
-                    tensors["pooled"] = condition.pooled[0]
-                self._write(path, tensors)
-                self.misses += 1
-            else:
-                self.hits += 1
-                tensors = stored
+            tensors = stored[prompt]
             self._text[prompt] = TextCondition(tensors["tokens"][None].cpu(), tensors["mask"][None].cpu(),
                                                tensors["pooled"][None].cpu() if "pooled" in tensors else None)
         merged = self._text[prompts[0]]

@@ -13,6 +13,7 @@ from torch import Tensor
 
 from vidar.backbones.base import Backbone, TextCondition
 from vidar.training.checks import require_finite_loss
+from vidar.training.distributed import clip_gradients, sharded
 from vidar.training.schedules import warmup_constant
 from vidar.video import flow
 from vidar.video.cache import EncodingCache
@@ -80,13 +81,19 @@ class VideoDiffusionModule(L.LightningModule):
         """Latents of clips [B, T, 3, H, W]; read from the encoding cache when there is one and the clips have keys."""
         if self.encoding_cache is None or clip_keys is None:
             return self.backbone.encode(video)
-        return self.encoding_cache.latents(self.backbone, video, clip_keys)
+        return self.encoding_cache.latents(self.backbone, video, clip_keys, agree=self._agree())
 
     def encode_text(self, prompts: Sequence[str]) -> TextCondition:
         """Text conditioning of prompts, through the encoding cache when there is one."""
         if self.encoding_cache is None:
             return self.backbone.encode_text(list(prompts))
-        return self.encoding_cache.text(self.backbone, list(prompts))
+        return self.encoding_cache.text(self.backbone, list(prompts), agree=self._agree())
+
+    def _agree(self):
+        """Under sharded training, how ranks agree on the number of encoder calls (every rank joins each one)."""
+        if self._trainer is None or not sharded(self.trainer):
+            return None
+        return lambda calls: int(self.all_gather(torch.tensor(calls, device=self.device)).max())
 
     def flow_loss(self, video: Tensor, prompts: Sequence[str], t: Tensor | None = None,
                   noise: Tensor | None = None, clip_keys: Sequence[str] | None = None,
@@ -123,8 +130,11 @@ class VideoDiffusionModule(L.LightningModule):
         t = ((torch.arange(b) + 0.5) / b).to(video.device)  # fixed times: a comparable number each epoch
         loss = self.flow_loss(video, batch["prompt"], t=t, clip_keys=batch.get("clip_key"), generator=generator)
         self.log("val/loss", loss, prog_bar=True, batch_size=b)
-        if batch_idx == 0 and self.trainer.is_global_zero and self.hparams.val_samples > 0:
-            self.write_samples(batch)
+        if batch_idx == 0 and self.hparams.val_samples > 0 and (self.trainer.is_global_zero or sharded(self.trainer)):
+            self.write_samples(batch)  # sharded weights: every rank joins the sampling's forward passes
+
+    def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None) -> None:
+        clip_gradients(self, optimizer, gradient_clip_val, gradient_clip_algorithm)
 
     def configure_optimizers(self):
         hp = self.hparams
@@ -155,13 +165,21 @@ class VideoDiffusionModule(L.LightningModule):
         return self.pipeline(steps, guidance_scale, shift)(first_frames, prompts, num_frames, seeds)
 
     def write_samples(self, batch: dict[str, Any]) -> list[Path]:
-        """Imagine the first `val_samples` clips of a batch; save mp4 (real | imagined) and a PNG strip."""
+        """Imagine the first `val_samples` clips of a batch; save mp4 (real | imagined) and a PNG strip.
+
+        Under a sharded strategy every rank calls this with its own batch (the same number of clips on each,
+        so the ranks run the same forward passes); rank 0 writes its samples.
+        """
         n = min(self.hparams.val_samples, batch["video"].shape[0])
+        if sharded(self.trainer):
+            n = int(self.all_gather(torch.tensor(n, device=self.device)).min())
         real = batch["video"][:n]
         was_training = self.training
         self.eval()
         imagined = self.generate(real[:, 0], batch["prompt"][:n], num_frames=real.shape[1], seeds=[0])[:, 0]
         self.train(was_training)
+        if not self.trainer.is_global_zero:
+            return []
         folder = Path(self.hparams.sample_dir or Path(self.trainer.default_root_dir) / "samples")
         written = []
         for i in range(n):
