@@ -53,7 +53,7 @@ def test_local_parts_load_in_order_and_a_failing_part_is_named(tmp_path):
     def broken(path):
         raise OSError("no vocabulary file")
 
-    with pytest.raises(ConfigError, match=r"cannot load .*tokenizer: no vocabulary file; see the layout for"):
+    with pytest.raises(ConfigError, match=r"cannot load .*tokenizer: OSError: no vocabulary file; see the layout for"):
         load_local_parts(tmp_path, {**loaders, "tokenizer": broken}, "backbone=x", layout)
     with pytest.raises(ConfigError, match=r"backbone=x needs weights: see the layout for PATH"):
         load_local_parts(None, loaders, "backbone=x", layout)
@@ -87,3 +87,38 @@ def test_bf16_keeps_float32_master_weights_and_timesteps_so_a_small_step_changes
     moved = [(a != p.detach()).float().mean().item() for a, p in zip(before, backbone.transformer.parameters())
              if p.grad is not None and p.grad.abs().sum() > 0]
     assert moved and sum(moved) / len(moved) > 0.9  # a 2e-5 step moves float32 weights; in bf16 it rounds away
+
+
+@pytest.mark.parametrize("name", ADAPTERS)
+def test_a_local_weights_folder_trains_generates_exports_and_reloads_through_the_real_preset(name, run_cli, tmp_path):
+    from conftest import TINY_DATA
+    from safetensors.torch import load_file
+
+    cls, _, (frames, height, width) = ADAPTERS[name]
+    preset, tokens = {"wan22": ("ti2v_5b", 64), "hunyuan": ("i2v_13b", 128)}[name]
+    torch.manual_seed(0)
+    tiny = cls(preset="tiny")
+    tiny.export_pretrained(tmp_path / "weights")  # every part's save_pretrained: the real preset's folder layout
+    backbone = [f"backbone={name}", f"backbone.preset={preset}", f"backbone.pretrained={tmp_path / 'weights'}",
+                f"backbone.params.max_text_tokens={tokens}"]
+    data = [o for o in TINY_DATA if not o.startswith(("data.num_frames", "data.height", "data.width"))]
+    run = tmp_path / "run"
+    trained = run_cli("train", *backbone, "target=video", "stage=[finetune]", *data, f"data.num_frames={frames}",
+                      f"data.height={height}", f"data.width={width}", "trainer.max_steps=2", f"hydra.run.dir={run}")
+    assert trained.returncode == 0, trained.stderr[-3000:]
+    generated = run_cli("generate", f"run={run}", "samples=1", "steps=1", f"hydra.run.dir={tmp_path / 'generate'}")
+    assert generated.returncode == 0 and (tmp_path / "generate/generate.json").is_file(), generated.stderr[-3000:]
+    exported = run_cli("export", f"run={run}", f"out={tmp_path / 'export'}", f"hydra.run.dir={tmp_path / 'x'}")
+    assert exported.returncode == 0, exported.stderr[-3000:]
+    assert (tmp_path / "export/vae").is_symlink()  # frozen parts link to the folder they came from
+
+    reloaded = cls(preset=preset, pretrained=str(tmp_path / "export"), max_text_tokens=tokens)
+    weights = load_file(run / "video/finetune/weights.safetensors")
+    state = reloaded.transformer.state_dict()
+    assert all(torch.equal(state[k], weights[f"backbone.transformer.{k}"]) for k in state)
+    assert any(not torch.equal(v, tiny.transformer.state_dict()[k]) for k, v in state.items())  # it trained
+
+    shard = next((tmp_path / "export/transformer").glob("*.safetensors"))
+    shard.write_bytes(b"not a safetensors file")
+    with pytest.raises(ConfigError, match=r"cannot load .*transformer"):
+        cls(preset=preset, pretrained=str(tmp_path / "export"), max_text_tokens=tokens)

@@ -48,8 +48,10 @@ def load_local_parts(
     for name, load in loaders.items():
         try:
             parts.append(load(root / name))
-        except (OSError, ValueError) as exc:
-            raise ConfigError(f"cannot load {root / name}: {exc}; {layout_help(root)}") from exc
+        except ConfigError:
+            raise
+        except Exception as exc:  # OSError, ValueError, safetensors' SafetensorError (a corrupt file), ...
+            raise ConfigError(f"cannot load {root / name}: {type(exc).__name__}: {exc}; {layout_help(root)}") from exc
     return tuple(parts)
 
 
@@ -157,6 +159,7 @@ class DiffusersBackbone(Backbone):
     name: str = "diffusers"
     presets: tuple[str, ...] = ()
     frozen_parts: tuple[str, ...] = ("vae", "text_encoder")
+    tokenizer_parts: tuple[str, ...] = ("tokenizer",)
     condition_latent_frames = 1
     frozen_encoders = True  # the VAE and text encoders never train: video.encoding_cache may store their outputs
     temporal_stride: int = 4
@@ -206,4 +209,20 @@ class DiffusersBackbone(Backbone):
         folder = Path(folder)
         self.transformer.save_pretrained(folder, safe_serialization=True)
         log.info("exported the %s transformer to %s", self.name, folder)
+        return folder
+
+    def export_pretrained(self, folder: str | Path, source: str | Path | None = None) -> Path:
+        """A whole diffusers-format folder, loadable as `backbone.pretrained`: the (fine-tuned) transformer,
+        and the frozen parts as links into `source` (the folder they came from) or, without one, saved."""
+        folder = Path(folder)
+        if (folder / "transformer").exists():
+            raise ConfigError(f"{folder} already holds an export (transformer/); choose another out=")
+        folder.mkdir(parents=True, exist_ok=True)
+        self.export_transformer(folder / "transformer")
+        for name in (*self.frozen_parts, *self.tokenizer_parts):
+            original = Path(source) / name if source else None
+            if original is not None and original.is_dir():
+                (folder / name).symlink_to(original.resolve(), target_is_directory=True)
+            else:
+                getattr(self, name).save_pretrained(folder / name)
         return folder

@@ -155,6 +155,7 @@ class HunyuanBackbone(DiffusersBackbone):
     """HunyuanVideo-I2V in vidar's convention: 16-channel scaled VAE latents, first latent frame token-replaced."""
 
     name, presets, frozen_parts = "hunyuan", PRESETS, ("vae", "text_encoder", "text_encoder_2")
+    tokenizer_parts = ("tokenizer", "tokenizer_2")
 
     def __init__(
         self,
