@@ -20,7 +20,8 @@ mixture:                                  # embodied pre-training: other tasks a
   - root: ${data.cache}/sim/transfer_cube_randomized
     weight: null
     generate: {kind: sim, task: transfer_cube, episodes: 4, split: randomized, seed: 1000, height: 120, width: 160, frame_stride: 5}
-idm_eval:                                 # held-out splits the IDM is scored on (idm/metrics.json), by name
+idm_eval:                                 # held-out splits the IDM is scored on (idm/metrics.json), by name;
+                                          # data.idm_eval=null turns them off (nothing collected or scored)
   clean:
     root: ${data.cache}/sim/heldout/transfer_cube_clean
     generate: {kind: sim, task: transfer_cube, episodes: 2, split: clean, seed: 500, height: 120, width: 160, frame_stride: 5}
@@ -36,5 +37,7 @@ height: 72               # aggregated frame (640x720 at full scale)
 width: 64
 batch_size: 4
 num_workers: 0
+episode_cache_mb: 0     # MB of whole aggregated episodes each loader worker keeps (least recently used
+                        # dropped first); 0 reads only each clip's frames from the files (~1.3 MB a 720x640 frame)
 val_episodes: 1
 samples_per_episode: 8

@@ -25,5 +25,7 @@ height: 72               # aggregated frame (640x720 at full scale)
 width: 64
 batch_size: 4
 num_workers: 0
+episode_cache_mb: 0     # MB of whole aggregated episodes each loader worker keeps (least recently used
+                        # dropped first); 0 reads only each clip's frames from the files (~1.3 MB a 720x640 frame)
 val_episodes: 1
 samples_per_episode: 8

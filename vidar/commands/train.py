@@ -50,7 +50,7 @@ def video_datamodule(sources: list[dict[str, Any]], cfg: DictConfig) -> VideoDat
     return VideoDataModule(
         sources, num_frames=d.num_frames, fps=d.fps, height=d.height, width=d.width, batch_size=d.batch_size,
         num_workers=d.num_workers, val_episodes=d.val_episodes, samples_per_episode=d.samples_per_episode,
-        seed=cfg.seed, embodiment=d.embodiment,
+        seed=cfg.seed, embodiment=d.embodiment, episode_cache_mb=d.get("episode_cache_mb", 0),
     )
 
 
@@ -114,6 +114,7 @@ def train_idm(cfg: DictConfig, run_dir: Path) -> StageResult:
         num_workers=d.num_workers, val_episodes=d.val_episodes, stride=settings.get("stride", 1), seed=cfg.seed,
         embodiment=d.embodiment, augment=builders.plain(settings.get("augment")),
         eval_sources={name: prepare_source(source) for name, source in (d.get("idm_eval") or {}).items()},
+        episode_cache_mb=d.get("episode_cache_mb", 0),
     )
     result = run_stage(
         "idm", module, datamodule, run_dir / "idm",

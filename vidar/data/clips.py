@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import logging
+import math
+from collections import OrderedDict
 from collections.abc import Sequence
+from numbers import Real
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +16,7 @@ from torch.utils.data import Dataset
 from vidar.data.embodiment import get_embodiment
 from vidar.data.hdf5 import read_episode, read_episode_meta
 from vidar.data.observation import aggregate, build_prompt
-from vidar.errors import DataError
+from vidar.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 
@@ -58,11 +61,42 @@ def resample(values: np.ndarray, positions: np.ndarray, stored: np.ndarray) -> n
     lo = np.clip(np.searchsorted(stored, np.floor(positions + 1e-6), side="left"), 0, len(stored) - 1)
     hi = np.minimum(lo + 1, len(stored) - 1)
     weight = np.clip(positions - stored[lo], 0.0, 1.0)
-    if np.all(weight < 1e-6):
+    weight[weight < 1e-6] = 0.0  # on a stored frame: its neighbour is not needed (`blend_frames` skips it)
+    if not weight.any():
         return values[lo]
     w = weight.reshape(-1, *([1] * (values.ndim - 1)))
     blended = (1 - w) * values[lo].astype(np.float64) + w * values[hi].astype(np.float64)
     return np.round(blended).astype(np.uint8) if values.dtype == np.uint8 else blended.astype(values.dtype)
+
+
+def blend_frames(positions: np.ndarray, indices: np.ndarray, num_steps: int) -> np.ndarray:
+    """Sorted unique stored steps a clip at `positions` needs: each frame, and its successor only where blended.
+
+    A rate the stored one divides needs exactly the clip's frames, so nothing else is read from the file.
+    """
+    blended = positions - indices >= 1e-6
+    return np.unique(np.concatenate([indices, np.minimum(indices[blended] + 1, num_steps - 1)]))
+
+
+def episode_cache_bytes(episode_cache_mb: float, cache: bool | None = None) -> int:
+    """Per-worker byte budget of whole aggregated episodes kept in memory; 0 reads only the frames an item needs.
+
+    `cache` is the old switch: True kept every episode a worker touched, without bound (about 1 GB per
+    640x720 episode per worker), so it is refused with the bounded replacement to use.
+    """
+    if cache is True:
+        raise ConfigError(
+            "cache=True kept every episode whole in each data-loader worker without bound and is gone; "
+            "set episode_cache_mb (data.episode_cache_mb) to a per-worker budget in MB, or leave it at 0 "
+            "to read only the frames each item needs"
+        )
+    if isinstance(episode_cache_mb, bool) or not isinstance(episode_cache_mb, Real) or not (
+        math.isfinite(episode_cache_mb) and episode_cache_mb >= 0
+    ):
+        raise ConfigError(
+            f"data.episode_cache_mb must be a finite number of MB >= 0 (0: no cache), got {episode_cache_mb!r}"
+        )
+    return int(episode_cache_mb * 2**20)
 
 
 def to_model_range(frames: np.ndarray) -> torch.Tensor:
@@ -72,16 +106,28 @@ def to_model_range(frames: np.ndarray) -> torch.Tensor:
 
 
 class _EpisodeStore:
-    """Aggregated frames, actions, qpos and prompt of each file, optionally cached in memory."""
+    """Aggregated frames, actions, qpos and prompt of each file, read per item or from a bounded LRU cache.
+
+    With no budget (the default) every `load` reads only the requested steps from the file (one chunk per
+    frame), so a worker holds one item's frames. With `cache_bytes` > 0 whole aggregated episodes are kept,
+    least recently used dropped first, never more than the budget; episodes bigger than it are read per item.
+    Each DataLoader worker has its own store, so the budget counts per worker.
+    """
 
     def __init__(
-        self, files: Sequence[Path], height: int, width: int, instruction: str | None, embodiment: str, cache: bool
+        self,
+        files: Sequence[Path],
+        height: int,
+        width: int,
+        instruction: str | None,
+        embodiment: str,
+        cache_bytes: int = 0,
     ) -> None:
         if not files:
             raise DataError("no episode files given; check data.root (list_episodes) or the source list")
         self.files = [Path(p) for p in files]
         self.height, self.width = height, width
-        self.instruction, self.embodiment, self.cache = instruction, embodiment, cache
+        self.instruction, self.embodiment, self.cache_bytes = instruction, embodiment, int(cache_bytes)
         get_embodiment(embodiment)
         self.meta = [read_episode_meta(p) for p in self.files]
         for path, meta in zip(self.files, self.meta):
@@ -90,7 +136,9 @@ class _EpisodeStore:
                     f"{path}: no `instruction` attribute (files from ACT's recorder have none); "
                     "set data.instruction (or the source's `instruction`) to the task text"
                 )
-        self._cached: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, str]] = {}
+        self._cached: OrderedDict[int, tuple[np.ndarray, np.ndarray, np.ndarray, str]] = OrderedDict()
+        self.cached_bytes = 0
+        self._too_big_warned = False
         self.fingerprints = [self._fingerprint(path) for path in self.files]
 
     def _fingerprint(self, path: Path) -> str:
@@ -98,14 +146,48 @@ class _EpisodeStore:
         stat = path.stat()
         return f"{path.resolve()}:{stat.st_size}:{stat.st_mtime_ns}:{self.height}x{self.width}:{self.embodiment}"
 
+    @property
+    def cached_episodes(self) -> list[int]:
+        """File indices held in the cache, least recently used first."""
+        return list(self._cached)
+
     def load(self, i: int, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
         """Frames uint8 [N,H,W,3], actions and qpos float32 [N,D], prompt for steps `indices` of file i."""
-        if self.cache:
-            if i not in self._cached:
-                self._cached[i] = self._read(i, None)
-            frames, action, qpos, prompt = self._cached[i]
-            return frames[indices], action[indices], qpos[indices], prompt
-        return self._read(i, indices)
+        if self.cache_bytes <= 0:
+            return self._read(i, indices)
+        entry = self._cached.get(i)
+        if entry is not None:
+            self._cached.move_to_end(i)
+        else:
+            frame_bytes = self.meta[i]["num_steps"] * self.height * self.width * 3
+            if frame_bytes > self.cache_bytes:
+                self._warn_too_big(i, frame_bytes)
+                return self._read(i, indices)
+            entry = self._read(i, None)
+            self._insert(i, entry)
+        frames, action, qpos, prompt = entry
+        return frames[indices], action[indices], qpos[indices], prompt
+
+    def _insert(self, i: int, entry: tuple[np.ndarray, np.ndarray, np.ndarray, str]) -> None:
+        """Keep `entry`, dropping least recently used episodes until the cache fits its budget."""
+        size = _entry_bytes(entry)
+        if size > self.cache_bytes:
+            return
+        while self._cached and self.cached_bytes + size > self.cache_bytes:
+            _, dropped = self._cached.popitem(last=False)
+            self.cached_bytes -= _entry_bytes(dropped)
+        self._cached[i] = entry
+        self.cached_bytes += size
+
+    def _warn_too_big(self, i: int, frame_bytes: int) -> None:
+        """Say once per store that an episode does not fit the cache budget, so it is read per item."""
+        if not self._too_big_warned:
+            self._too_big_warned = True
+            log.warning(
+                "%s: its aggregated frames take %.0f MB, more than the episode cache's %.0f MB per worker; "
+                "such episodes are read frame by frame (raise data.episode_cache_mb to cache them)",
+                self.files[i], frame_bytes / 2**20, self.cache_bytes / 2**20,
+            )
 
     def _read(self, i: int, indices: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
         """Read (some steps of) file i and aggregate its views."""
@@ -115,8 +197,17 @@ class _EpisodeStore:
         return frames, ep.action, ep.qpos, build_prompt(spec, ep.instruction)
 
 
+def _entry_bytes(entry: tuple[np.ndarray, np.ndarray, np.ndarray, str]) -> int:
+    """Memory of a cached episode's arrays."""
+    return sum(a.nbytes for a in entry[:3])
+
+
 class ClipDataset(Dataset):
-    """Clips of `num_frames` aggregated frames at `fps`, from random (or fixed) start points."""
+    """Clips of `num_frames` aggregated frames at `fps`, from random (or fixed) start points.
+
+    Each item reads only its clip's frames from the file; `episode_cache_mb` > 0 keeps whole aggregated
+    episodes instead, up to that many MB per worker (least recently used dropped first).
+    """
 
     def __init__(
         self,
@@ -129,15 +220,17 @@ class ClipDataset(Dataset):
         embodiment: str = "aloha",
         samples_per_episode: int = 1,
         seed: int = 0,
-        cache: bool = True,
+        cache: bool | None = None,
         random_start: bool = True,
+        episode_cache_mb: float = 0.0,
     ) -> None:
         if num_frames < 1 or not fps > 0 or samples_per_episode < 1:
             raise DataError(
                 f"clip settings must be positive: num_frames={num_frames}, fps={fps}, "
                 f"samples_per_episode={samples_per_episode}; fix data.num_frames / data.fps"
             )
-        self.store = _EpisodeStore(files, height, width, instruction, embodiment, cache)
+        budget = episode_cache_bytes(episode_cache_mb, cache)
+        self.store = _EpisodeStore(files, height, width, instruction, embodiment, budget)
         self.num_frames, self.fps = num_frames, float(fps)
         self.samples_per_episode, self.seed = samples_per_episode, seed
         self.random_start = random_start
@@ -180,7 +273,7 @@ class ClipDataset(Dataset):
                 "%s: %d steps is shorter than a clip (%d steps); the last frame and action are repeated",
                 self.store.files[file_idx], steps, needed,
             )
-        stored = np.unique(np.concatenate([indices, np.minimum(indices + 1, steps - 1)]))
+        stored = blend_frames(positions, indices, steps)
         frames, action, qpos, prompt = self.store.load(file_idx, stored)
         frames, action, qpos = (resample(v, positions, stored) for v in (frames, action, qpos))
         return {
@@ -194,7 +287,10 @@ class ClipDataset(Dataset):
 
 
 class FrameDataset(Dataset):
-    """Every `stride`-th aggregated frame of every episode with its action, for inverse dynamics."""
+    """Every `stride`-th aggregated frame of every episode with its action, for inverse dynamics.
+
+    Each item reads its one frame from the file unless `episode_cache_mb` > 0 (as for ClipDataset).
+    """
 
     def __init__(
         self,
@@ -203,11 +299,13 @@ class FrameDataset(Dataset):
         width: int,
         embodiment: str = "aloha",
         stride: int = 1,
-        cache: bool = True,
+        cache: bool | None = None,
+        episode_cache_mb: float = 0.0,
     ) -> None:
         if stride < 1:
             raise DataError(f"frame stride must be >= 1, got {stride}; fix the IDM data stride")
-        self.store = _EpisodeStore(files, height, width, "", embodiment, cache)
+        budget = episode_cache_bytes(episode_cache_mb, cache)
+        self.store = _EpisodeStore(files, height, width, "", embodiment, budget)
         self.items = [(i, t) for i, m in enumerate(self.store.meta) for t in range(0, m["num_steps"], stride)]
 
     def __len__(self) -> int:

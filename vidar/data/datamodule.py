@@ -15,7 +15,7 @@ from torch import Tensor
 from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
 from vidar.data.augment import AugmentedDataset, FrameAugment
-from vidar.data.clips import ClipDataset, FrameDataset
+from vidar.data.clips import ClipDataset, FrameDataset, episode_cache_bytes
 from vidar.data.hdf5 import ACTION, list_episodes
 from vidar.data.mixture import mixture_sampler
 from vidar.errors import DataError
@@ -67,15 +67,27 @@ def split_files(sources: list[dict[str, Any]], val_episodes: int) -> tuple[list[
 
 
 class _SourcesDataModule(L.LightningDataModule, ABC):
-    """Shared logic: sources, train/val split, mixture sampling and loaders."""
+    """Shared logic: sources, train/val split, mixture sampling and loaders.
+
+    `episode_cache_mb` is each dataset's per-worker budget of whole aggregated episodes kept in memory;
+    0 (the default) reads only the frames each item needs from the files.
+    """
 
     def __init__(
-        self, sources: Sequence[Mapping[str, Any]], batch_size: int, num_workers: int, val_episodes: int, seed: int
+        self,
+        sources: Sequence[Mapping[str, Any]],
+        batch_size: int,
+        num_workers: int,
+        val_episodes: int,
+        seed: int,
+        episode_cache_mb: float = 0.0,
     ) -> None:
         super().__init__()
         self.sources = parse_sources(sources)
         self.batch_size, self.num_workers = batch_size, num_workers
         self.val_episodes, self.seed = val_episodes, seed
+        episode_cache_bytes(episode_cache_mb)  # a bad budget fails here, before any file is listed
+        self.episode_cache_mb = episode_cache_mb
         self.train_sets: list[Dataset] = []
         self.val_set: Dataset | None = None
 
@@ -130,8 +142,9 @@ class VideoDataModule(_SourcesDataModule):
         samples_per_episode: int = 4,
         seed: int = 0,
         embodiment: str = "aloha",
+        episode_cache_mb: float = 0.0,
     ) -> None:
-        super().__init__(sources, batch_size, num_workers, val_episodes, seed)
+        super().__init__(sources, batch_size, num_workers, val_episodes, seed, episode_cache_mb)
         self.num_frames, self.fps, self.height, self.width = num_frames, fps, height, width
         self.samples_per_episode, self.embodiment = samples_per_episode, embodiment
 
@@ -141,6 +154,7 @@ class VideoDataModule(_SourcesDataModule):
             files, self.num_frames, self.fps, self.height, self.width,
             instruction=source["instruction"], embodiment=self.embodiment,
             samples_per_episode=self.samples_per_episode, seed=self.seed, random_start=train,
+            episode_cache_mb=self.episode_cache_mb,
         )
 
 
@@ -165,8 +179,9 @@ class FrameDataModule(_SourcesDataModule):
         embodiment: str = "aloha",
         augment: Mapping[str, Any] | None = None,
         eval_sources: Mapping[str, Mapping[str, Any]] | None = None,
+        episode_cache_mb: float = 0.0,
     ) -> None:
-        super().__init__(sources, batch_size, num_workers, val_episodes, seed)
+        super().__init__(sources, batch_size, num_workers, val_episodes, seed, episode_cache_mb)
         self.height, self.width, self.stride, self.embodiment = height, width, stride, embodiment
         self.augment = FrameAugment.from_config(augment, embodiment)
         self.eval_sources = {str(name): dict(source) for name, source in (eval_sources or {}).items()}
@@ -181,7 +196,8 @@ class FrameDataModule(_SourcesDataModule):
 
     def _build(self, files: list[Path], source: dict[str, Any], train: bool) -> Dataset:
         """Every `stride`-th frame of the files; training items pass through `augment` ({color_jitter, flip})."""
-        dataset = FrameDataset(files, self.height, self.width, embodiment=self.embodiment, stride=self.stride)
+        dataset = FrameDataset(files, self.height, self.width, embodiment=self.embodiment, stride=self.stride,
+                               episode_cache_mb=self.episode_cache_mb)
         return AugmentedDataset(dataset, self.augment) if train and self.augment is not None else dataset
 
     def setup(self, stage: str | None = None) -> None:

@@ -223,15 +223,29 @@ def _frame_selection(path: Path, frames: Sequence[int] | None, steps: int) -> tu
     return order, inverse
 
 
+def _read_rows(ds: h5py.Dataset, order: Any) -> np.ndarray:
+    """Rows `order` (a slice, or increasing unique indices) of `ds`, and no others.
+
+    Each run of consecutive indices is read as one slice: h5py's fancy indexing of scattered rows costs
+    about 100x more on a chunked image dataset, and a slice touches only the chunks (frames) it covers.
+    """
+    if isinstance(order, slice):
+        return ds[order]
+    order = np.asarray(order, dtype=np.int64)
+    breaks = np.flatnonzero(np.diff(order) != 1) + 1
+    runs = zip(np.concatenate([[0], breaks]), np.concatenate([breaks, [len(order)]]))
+    return np.concatenate([ds[int(order[a]) : int(order[b - 1]) + 1] for a, b in runs])
+
+
 def _read(f: h5py.File, field: str, order: Any) -> np.ndarray:
     """Read rows `order` of a signal dataset as float32."""
-    return np.asarray(f[field][order], dtype=np.float32)
+    return np.asarray(_read_rows(f[field], order), dtype=np.float32)
 
 
 def _read_images(path: Path, f: h5py.File, key: str, order: Any) -> np.ndarray:
     """Read frames of one camera; JPEG rows (aloha's compressed recorder) are decoded."""
     ds = f[IMAGES][key]
-    data = ds[order]
+    data = _read_rows(ds, order)
     if ds.ndim == 4 and ds.shape[-1] == 3 and ds.dtype == np.uint8:
         return data
     if ds.ndim == 2 and ds.dtype == np.uint8 and _attr(f, "compress"):

@@ -1,0 +1,212 @@
+"""Peak memory and clips/s of a 4-worker DataLoader over ClipDataset: whole cached episodes vs per-clip reads.
+
+Writes N full-size episodes (three 480x640 cameras, gzip, one frame per chunk, as `write_episode` stores
+them; a smooth moving pattern, so gzip has something to compress) and loads clips of their 640x720
+(width x height) aggregated frames with 4 workers, in three ways:
+
+- `whole episodes`: the old default, every episode a worker touches aggregated and kept (reproduced with
+  an episode_cache_mb budget bigger than the whole data set, so nothing is ever dropped);
+- `frames per clip`: the new default (episode_cache_mb 0), only each clip's frames read from the file;
+- `LRU N MB`: whole episodes kept up to N MB per worker (episode_cache_mb N).
+
+Each way runs in a fresh process of its own (so no way inherits another's heap into its forked workers),
+over the same shuffled clips. Memory is sampled every 50 ms over the main process and its workers: the
+sum of RSS (shared pages counted once per process) and the sum of PSS (shared pages split between them).
+
+Run: python bench/bench_loader.py [--episodes 50 --steps 50 --batches 60 --root DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+CAM_H, CAM_W, AGG_H, AGG_W = 480, 640, 720, 640  # a real ALOHA's cameras; the unified frame at full scale
+CAMS = ("top", "left_wrist", "right_wrist")
+STORED_FPS = 10.0  # what `vidar collect` stores (50 Hz / frame_stride 5)
+
+
+def frames(episode: int, camera: int, steps: int) -> np.ndarray:
+    """uint8 [steps, 480, 640, 3]: smooth gradients drifting over time, different per episode and camera."""
+    y = np.linspace(0, 1, CAM_H, dtype=np.float32)[:, None, None]
+    x = np.linspace(0, 1, CAM_W, dtype=np.float32)[None, :, None]
+    ch = np.arange(3, dtype=np.float32)[None, None, :]
+    phase = 0.37 * episode + 1.3 * camera
+    out = np.empty((steps, CAM_H, CAM_W, 3), np.uint8)
+    for t in range(steps):
+        s = phase + 0.15 * t
+        value = 128 + 60 * np.sin(6 * x + 4 * y + s + ch) + 50 * np.cos(5 * y - 3 * x + 0.7 * s - ch)
+        out[t] = np.clip(value, 0, 255).astype(np.uint8)
+    return out
+
+
+def write_data(root: Path, episodes: int, steps: int) -> list[Path]:
+    """The benchmark's episode files in `root` (made once, reused when already there)."""
+    from vidar.data.episode import Episode
+    from vidar.data.hdf5 import read_episode_meta, write_episode
+    from vidar.errors import DataError
+
+    def complete(path: Path) -> bool:
+        """An episode of `steps` steps is there (a broken file from an interrupted run is rewritten)."""
+        try:
+            return path.exists() and read_episode_meta(path)["num_steps"] == steps
+        except DataError:
+            return False
+
+    paths = [root / f"episode_{i:04d}.hdf5" for i in range(episodes)]
+    missing = [path for path in paths if not complete(path)]
+    if missing:
+        bound = len(missing) * steps * len(CAMS) * CAM_H * CAM_W * 3  # uncompressed: gzip only shrinks it
+        free = shutil.disk_usage(root).free
+        if bound > 10e9 or bound > free - 2e9:
+            sys.exit(f"{len(missing)} episodes of {steps} steps may take up to {bound / 1e9:.1f} GB, "
+                     f"{free / 1e9:.1f} GB free in {root} (limit 10 GB): use fewer --episodes / --steps")
+        print(f"writing {len(missing)} episodes of {steps} steps to {root} (up to {bound / 1e9:.1f} GB)...", flush=True)
+    start = time.perf_counter()
+    for path in missing:
+        i = paths.index(path)
+        views = {cam: frames(i, c, steps) for c, cam in enumerate(CAMS)}
+        rng = np.random.default_rng(i)
+        action = rng.normal(size=(steps, 14)).astype(np.float32)
+        write_episode(path, Episode(views=views, qpos=action, action=action, instruction="transfer the cube",
+                                    fps=STORED_FPS))
+    if missing:
+        print(f"  {time.perf_counter() - start:.0f} s", flush=True)
+    return paths
+
+
+class MemorySampler(threading.Thread):
+    """Peak summed RSS and PSS of this process and its children (the DataLoader workers), sampled."""
+
+    def __init__(self, interval: float = 0.05) -> None:
+        super().__init__(daemon=True)
+        self.interval, self.peak_rss, self.peak_pss, self.peak_worker_rss = interval, 0, 0, 0
+        self.done = threading.Event()
+
+    def run(self) -> None:
+        import psutil
+
+        me = psutil.Process()
+        while not self.done.is_set():
+            rss = pss = worker = 0
+            for proc in [me, *me.children(recursive=True)]:
+                try:
+                    info = proc.memory_full_info()
+                except (psutil.NoSuchProcess, psutil.AccessDenied):
+                    continue
+                rss, pss = rss + info.rss, pss + getattr(info, "pss", info.rss)
+                if proc.pid != me.pid:
+                    worker = max(worker, info.rss)
+            self.peak_rss, self.peak_pss = max(self.peak_rss, rss), max(self.peak_pss, pss)
+            self.peak_worker_rss = max(self.peak_worker_rss, worker)
+            self.done.wait(self.interval)
+
+
+def run_way(args: argparse.Namespace) -> dict:
+    """Load `args.batches` batches with `args.workers` workers and episode_cache_mb `args.cache_mb` (this process)."""
+    import torch
+    from torch.utils.data import DataLoader
+
+    from vidar.data.clips import ClipDataset
+    from vidar.data.hdf5 import list_episodes
+
+    files = list_episodes(args.root)[: args.episodes]
+    dataset = ClipDataset(files, args.num_frames, STORED_FPS, AGG_H, AGG_W, samples_per_episode=4,
+                          episode_cache_mb=args.cache_mb)
+    sampler = MemorySampler()
+    sampler.start()
+    time.sleep(0.2)
+    loader = DataLoader(dataset, batch_size=args.batch_size, shuffle=True, num_workers=args.workers,
+                        generator=torch.Generator().manual_seed(0))
+    start = time.perf_counter()
+    first = None
+    count = 0
+    for batch in loader:
+        count += 1
+        if first is None:
+            first = time.perf_counter()
+        del batch
+        if count == args.batches:
+            break
+    end = time.perf_counter()
+    time.sleep(0.2)
+    sampler.done.set()
+    sampler.join()
+    clips = (count - 1) * args.batch_size
+    return {
+        "first_batch_s": first - start,
+        "clips_per_s": clips / (end - first) if end > first else float("nan"),
+        "peak_rss": sampler.peak_rss, "peak_pss": sampler.peak_pss, "peak_worker_rss": sampler.peak_worker_rss,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--steps", type=int, default=50, help="steps per episode (stored at 10 Hz)")
+    parser.add_argument("--batches", type=int, default=60, help="batches loaded per way")
+    parser.add_argument("--batch-size", type=int, default=2)
+    parser.add_argument("--workers", type=int, default=4)
+    parser.add_argument("--num-frames", type=int, default=8, help="frames per clip (10 fps, the stored rate)")
+    parser.add_argument("--lru-mb", type=float, default=512, help="budget of the bounded-cache way (MB per worker)")
+    parser.add_argument("--root", help="folder for the episodes (kept; default: a temporary one, deleted)")
+    parser.add_argument("--keep", action="store_true", help="keep a temporary --root")
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--cache-mb", type=float, default=0.0, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        print(json.dumps(run_way(args)))
+        return
+
+    temporary = args.root is None
+    root = Path(args.root or tempfile.mkdtemp(prefix="vidar_bench_loader_"))
+    root.mkdir(parents=True, exist_ok=True)
+    try:
+        paths = write_data(root, args.episodes, args.steps)
+        disk = sum(p.stat().st_size for p in paths)
+        episode_mb = args.steps * AGG_H * AGG_W * 3 / 2**20
+        whole_mb = math.ceil(args.episodes * episode_mb * 1.05) + 1  # more than every episode: nothing dropped
+        print(f"{args.episodes} episodes x {args.steps} steps x 3 cameras {CAM_W}x{CAM_H}: {disk / 1e9:.2f} GB on "
+              f"disk; {episode_mb:.0f} MB per aggregated {AGG_W}x{AGG_H} episode; {args.workers} workers, "
+              f"{args.batches} batches of {args.batch_size} clips of {args.num_frames} frames, shuffled", flush=True)
+        ways = [("frames per clip (new default)", 0.0), (f"LRU {args.lru_mb:g} MB per worker", args.lru_mb),
+                ("whole episodes (old default)", float(whole_mb))]
+        rows = []
+        for name, cache_mb in ways:
+            command = [sys.executable, __file__, "--child", "--root", str(root), "--episodes", str(args.episodes),
+                       "--batches", str(args.batches), "--batch-size", str(args.batch_size),
+                       "--workers", str(args.workers), "--num-frames", str(args.num_frames),
+                       "--cache-mb", str(cache_mb)]
+            start, load = time.perf_counter(), os.getloadavg()[0]
+            done = subprocess.run(command, capture_output=True, text=True, check=True)
+            result = json.loads(done.stdout.strip().splitlines()[-1])
+            result["load"] = (load, os.getloadavg()[0])  # other work on the machine slows every way alike
+            print(f"  {name}: {time.perf_counter() - start:.0f} s", flush=True)
+            rows.append((name, cache_mb, result))
+        print(f"{os.cpu_count()} CPU cores; load average (1 min) before -> after each way")
+        print()
+        print("| reads | episode_cache_mb | clips/s | first batch (s) | peak RSS, sum (GB) | peak PSS, sum (GB) "
+              "| peak RSS, largest worker (GB) | load |")
+        print("|---|---|---|---|---|---|---|---|")
+        for name, cache_mb, r in rows:
+            print(f"| {name} | {cache_mb:g} | {r['clips_per_s']:.2f} | {r['first_batch_s']:.1f} | "
+                  f"{r['peak_rss'] / 1e9:.2f} | {r['peak_pss'] / 1e9:.2f} | {r['peak_worker_rss'] / 1e9:.2f} | "
+                  f"{r['load'][0]:.1f} -> {r['load'][1]:.1f} |")
+    finally:
+        if temporary and not args.keep:
+            shutil.rmtree(root, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
