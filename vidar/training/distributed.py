@@ -84,7 +84,6 @@ def clip_gradients(module: Any, optimizer: Any, value: float | None, algorithm: 
     module.clip_gradients(optimizer, gradient_clip_val=value, gradient_clip_algorithm=algorithm)
 
 
-
 def in_every_rank_forward(trainer: Any, work: Callable[[], T]) -> T:
     """`work()` on every rank, where sharded weights can be used outside a training or validation step.
 
