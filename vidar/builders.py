@@ -9,18 +9,14 @@ from typing import Any
 
 import lightning as L
 from hydra.utils import instantiate
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from vidar import registry
 from vidar.backbones.base import Backbone
 from vidar.errors import ConfigError, PluginError, VidarError
+from vidar.nodes import plain
 
 log = logging.getLogger(__name__)
-
-
-def plain(node: Any) -> Any:
-    """A config node as plain Python containers (safe for checkpoints loaded with weights_only)."""
-    return OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else node
 
 
 def create_plugin(kind: str, node: DictConfig, interface: type) -> Any:

@@ -12,15 +12,10 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-log = logging.getLogger(__name__)
-
 from vidar.errors import ConfigError
+from vidar.nodes import plain
 
-
-def _plain(node: Any) -> Any:
-    from omegaconf import OmegaConf
-
-    return OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else node
+log = logging.getLogger(__name__)
 
 
 GENERATORS = ("synthetic", "sim")
@@ -56,7 +51,7 @@ def _generate(root: Path, generate: dict[str, Any]) -> None:
 
 def prepare_source(source: DictConfig | dict) -> dict[str, Any]:
     """A data source {root, instruction, weight}; a source with `generate` is made on first use."""
-    source = _plain(source)
+    source = plain(source)
     root = Path(str(source["root"])).expanduser()
     generate = source.get("generate")
     if generate:
@@ -89,7 +84,7 @@ def camera_size(data: DictConfig) -> tuple[int, int]:
         if shapes:
             height, width = next(iter(shapes.values()))[1:3]
             return int(height), int(width)
-    generate = _plain(data.get("generate")) or {}
+    generate = plain(data.get("generate")) or {}
     if generate.get("height") and generate.get("width"):
         return int(generate["height"]), int(generate["width"])
     log.warning("cannot tell the camera size of the episodes in %s; rendering at the simulator's default %dx%d "

@@ -39,6 +39,12 @@ def steps_of(frames: int, fps: float, rate: float = CONTROL_FPS) -> int:
     return int(round(frames * rate / fps))
 
 
+def module_device(module: torch.nn.Module) -> torch.device:
+    """Where a module's parameters are (cpu for a module without any)."""
+    parameter = next(module.parameters(), None)
+    return parameter.device if parameter is not None else torch.device("cpu")
+
+
 class FrameDecoder:
     """Aggregated frames (uint8 [T, H, W, 3] or float [T, 3, H, W] in [-1, 1]) -> real-unit actions [T, A]."""
 
@@ -51,8 +57,7 @@ class FrameDecoder:
 
     @property
     def device(self) -> torch.device:
-        parameter = next(self.model.parameters(), None)
-        return parameter.device if parameter is not None else torch.device("cpu")
+        return module_device(self.model)
 
     @torch.no_grad()
     def __call__(self, frames: np.ndarray | torch.Tensor) -> torch.Tensor:

@@ -27,7 +27,7 @@ from vidar.data.embodiment import get_embodiment
 from vidar.data.observation import aggregate, build_prompt, layout
 from vidar.errors import ConfigError
 from vidar.policies.base import EpisodeContext, Policy
-from vidar.policies.frames import CONTROL_FPS, FrameDecoder, steps_of, to_control_rate
+from vidar.policies.frames import CONTROL_FPS, FrameDecoder, module_device, steps_of, to_control_rate
 from vidar.rerank.base import Candidates, Reranker
 from vidar.video.io import to_uint8_frames
 
@@ -210,7 +210,7 @@ class VidarPolicy:
             lead = policies[rows[0]]
             observations = torch.stack([policies[i].observe(images[i]) for i in rows])
             start = time.perf_counter()
-            videos = lead.pipeline(observations.to(_device(lead.pipeline.backbone)),
+            videos = lead.pipeline(observations.to(module_device(lead.pipeline.backbone)),
                                    [build_prompt(policies[i].spec, instructions[i]) for i in rows],
                                    lead.num_frames, [policies[i].seeds() for i in rows]).float().cpu()
             generation = time.perf_counter() - start
@@ -234,11 +234,6 @@ class VidarPolicy:
         timing = {"generation": generation, "rerank": reranked - start, "decode": done - reranked,
                   "total": generation + done - start}
         return Plan(videos, chosen, scores, details, plan, timing)
-
-
-def _device(module: torch.nn.Module) -> torch.device:
-    parameter = next(module.parameters(), None)
-    return parameter.device if parameter is not None else torch.device("cpu")
 
 
 def build_reranker(node: DictConfig | None) -> Reranker | None:
