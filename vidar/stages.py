@@ -121,8 +121,8 @@ def save_weights(
 ) -> Path:
     """Save a module's weights with an identity (what model they belong to), atomically.
 
-    `state` is the module's full state dict when the module itself holds only shards of it (FSDP:
-    `trainer.strategy.lightning_module_state_dict()` gathers it); tied weights are stored once either way.
+    `state` is the module's full state dict when the module itself holds only shards of it (FSDP, ZeRO-3:
+    `full_state_dict` gathers it); tied weights are stored once either way.
     """
     metadata = {"vidar": json.dumps(identity, sort_keys=True)}
     with atomic_path(path) as tmp:
@@ -150,8 +150,9 @@ def tied_copies(module: torch.nn.Module) -> set[str]:
 def full_state_dict(trainer: L.Trainer) -> dict[str, torch.Tensor] | None:
     """The gathered state dict under a sharding strategy (a collective: every rank calls it), else None.
 
-    FSDP: the full state dict on rank 0, whatever `state_dict_type` the checkpoints use. ZeRO-3: every parameter gathered with DeepSpeed's
-    `GatheredParameters` (verified on paper only: DeepSpeed is not installed where the tests run).
+    FSDP: the full state dict on rank 0, whatever `state_dict_type` the checkpoints use. ZeRO-3: every
+    parameter gathered with DeepSpeed's `GatheredParameters` (verified on paper only: DeepSpeed is not
+    installed where the tests run).
     """
     from lightning.pytorch.strategies import FSDPStrategy
 
