@@ -8,14 +8,11 @@ from typing import Any
 
 from omegaconf import DictConfig
 
+from vidar.commands import load_triton_first
+
 log = logging.getLogger(__name__)
 
-# Triton (torch's compiler, loaded by lightning/timm/torchvision) and Mesa's software GL (what MuJoCo renders
-# with on a CPU machine) each bring their own LLVM; triton must load first or importing it later segfaults.
-try:
-    import triton  # noqa: F401
-except ImportError:
-    pass
+load_triton_first()
 
 
 def evaluate(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:

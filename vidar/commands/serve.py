@@ -9,12 +9,11 @@ from typing import Any
 
 from omegaconf import DictConfig
 
+from vidar.commands import load_triton_first
+
 log = logging.getLogger(__name__)
 
-try:  # see vidar.commands.evaluate: triton must load before Mesa's LLVM
-    import triton  # noqa: F401
-except ImportError:
-    pass
+load_triton_first()
 
 
 def serve(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
@@ -23,12 +22,10 @@ def serve(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     from vidar.errors import ConfigError
     from vidar.policies import EpisodeContext, build_policy
     from vidar.serve.messages import RequestReader
-    from vidar.serve.server import PolicyServer, is_loopback
+    from vidar.serve.server import PolicyServer, require_api_key
 
     api_key = os.environ.get(str(cfg.api_key_env)) if cfg.get("api_key_env") else None
-    if not is_loopback(str(cfg.host)) and not api_key:  # before any weights load
-        raise ConfigError(f"host={cfg.host} serves other machines and needs an API key: export {cfg.api_key_env}=<key> "
-                          "(the clients send it as 'Authorization: Api-Key <key>'), or bind host=127.0.0.1")
+    require_api_key(str(cfg.host), api_key, str(cfg.api_key_env))  # before any weights load
     size = (cfg.camera_height, cfg.camera_width)
     if (size[0] is None) != (size[1] is None):
         raise ConfigError("set both camera_height and camera_width, or neither")

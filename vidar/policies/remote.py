@@ -119,8 +119,7 @@ class RemotePolicy:
             metadata = wire.unpack(self._connection.recv(timeout=self.connect_timeout_s))
         except ConnectionClosed as exc:
             self._connection = None
-            reason = exc.rcvd.reason if exc.rcvd is not None else "no reason given"
-            raise RemoteError(f"{self.url} closed the connection: {reason}") from None
+            raise RemoteError(f"{self.url} closed the connection: {_close_reason(exc)}") from None
         except (OSError, TimeoutError, InvalidHandshake, InvalidURI) as exc:
             self._connection = None
             raise RemoteError(f"cannot reach a policy server at {self.url} ({type(exc).__name__}: {exc}); start one "
@@ -157,8 +156,7 @@ class RemotePolicy:
             raise RemoteError(f"{self.url} did not answer within {self.timeout_s:g} s (policy.timeout_s)") from None
         except ConnectionClosed as exc:
             self._connection = None
-            reason = exc.rcvd.reason if exc.rcvd is not None and exc.rcvd.reason else "no reason given"
-            raise RemoteError(f"{self.url} closed the connection ({reason})") from None
+            raise RemoteError(f"{self.url} closed the connection ({_close_reason(exc)})") from None
 
     def close(self) -> None:
         """Close the connection (the next request reconnects)."""
@@ -169,6 +167,12 @@ class RemotePolicy:
     def _image(self, image: np.ndarray) -> np.ndarray:
         image = np.ascontiguousarray(image, dtype=np.uint8)
         return np.ascontiguousarray(image.transpose(2, 0, 1)) if self.image_layout == "chw" else image
+
+
+def _close_reason(closed: Exception) -> str:
+    """The reason a websockets ConnectionClosed carries, if the peer gave one."""
+    frame = getattr(closed, "rcvd", None)
+    return frame.reason if frame is not None and frame.reason else "no reason given"
 
 
 def build(node: DictConfig) -> Policy:

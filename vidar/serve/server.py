@@ -54,6 +54,13 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+def require_api_key(host: str, api_key: str | None, env_name: str = "VIDAR_API_KEY") -> None:
+    """A server reachable beyond this machine needs an API key: ConfigError otherwise (before anything loads)."""
+    if not is_loopback(host) and not api_key:
+        raise ConfigError(f"host={host} serves other machines and needs an API key: export {env_name}=<key> "
+                          "(the clients send it as 'Authorization: Api-Key <key>'), or bind host=127.0.0.1")
+
+
 @dataclass
 class Session:
     """One connected robot: its own copy of the policy and where its episode stands."""
@@ -93,10 +100,7 @@ class PolicyServer:
         max_requests: int | None = None,
         policy_name: str = "policy",
     ) -> None:
-        if not is_loopback(host) and not api_key:
-            raise ConfigError(f"serving on {host} reaches beyond this machine and needs an API key: set the "
-                              "environment variable that serve.api_key_env names (default VIDAR_API_KEY), "
-                              "or bind host=127.0.0.1")
+        require_api_key(host, api_key)
         if int(max_batch) < 1 or int(max_clients) < 1 or int(max_message_bytes) < 1024:
             raise ConfigError("serve.max_batch and serve.max_clients must be positive and serve.max_message_mb at "
                               f"least 0.001, got {max_batch}, {max_clients}, {max_message_bytes / 2**20:.4f}")
