@@ -5,7 +5,8 @@ from __future__ import annotations
 import io
 import logging
 import re
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -13,8 +14,10 @@ import h5py
 import numpy as np
 
 from vidar.atomic import atomic_path
+from vidar.data.cameras import CameraMap
 from vidar.data.embodiment import get_embodiment
 from vidar.data.episode import Episode
+from vidar.data.formats import EpisodeRef
 from vidar.errors import DataError
 
 log = logging.getLogger(__name__)
@@ -28,29 +31,64 @@ ACT_FPS = 50.0
 
 def write_episode(path: str | Path, episode: Episode, compress: bool = True) -> Path:
     """Write `episode` to `path` atomically (temp file in the same folder, then rename)."""
+    return write_episode_parts(path, [episode], compress)
+
+
+def write_episode_parts(path: str | Path, parts: Iterable[Episode], compress: bool = True) -> Path:
+    """Write an episode given as consecutive parts (Episodes of some steps each), atomically.
+
+    A long full-size episode (e.g. converted from a LeRobot video) is written part by part and never
+    held in memory whole; the first part gives the instruction, embodiment, fps and cameras.
+    """
     path = Path(path)
-    episode.validate(str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path, fsync=True) as tmp:
         with h5py.File(tmp, "w") as f:
-            f.attrs["sim"] = True
-            f.attrs["instruction"] = episode.instruction
-            f.attrs["embodiment"] = episode.embodiment
-            f.attrs["fps"] = float(episode.fps)
-            images = f.create_group(IMAGES)
-            for name, view in episode.views.items():
-                images.create_dataset(
-                    name,
-                    data=view,
-                    chunks=(1, *view.shape[1:]),
-                    compression="gzip" if compress else None,
-                    compression_opts=4 if compress else None,
-                )
-            qvel = episode.qvel if episode.qvel is not None else np.zeros_like(episode.qpos)
-            f.create_dataset(QPOS, data=episode.qpos)
-            f.create_dataset(QVEL, data=qvel.astype(np.float32))
-            f.create_dataset(ACTION, data=episode.action)
+            steps = 0
+            for part in parts:
+                part.validate(str(path))
+                if steps == 0:
+                    _create_layout(f, part, compress)
+                _append(path, f, part, steps)
+                steps += part.num_steps
+            if steps == 0:
+                raise DataError(f"{path}: no steps to write; an episode needs at least one")
     return path
+
+
+def _create_layout(f: h5py.File, first: Episode, compress: bool) -> None:
+    """Root attributes and growable datasets shaped after the episode's first part."""
+    f.attrs["sim"] = True
+    f.attrs["instruction"] = first.instruction
+    f.attrs["embodiment"] = first.embodiment
+    f.attrs["fps"] = float(first.fps)
+    images = f.create_group(IMAGES)
+    for name, view in first.views.items():
+        images.create_dataset(
+            name, shape=(0, *view.shape[1:]), maxshape=(None, *view.shape[1:]), dtype=np.uint8,
+            chunks=(1, *view.shape[1:]), compression="gzip" if compress else None,
+            compression_opts=4 if compress else None,
+        )
+    dim = first.action.shape[1]
+    for field in (QPOS, QVEL, ACTION):
+        f.create_dataset(field, shape=(0, dim), maxshape=(None, dim), dtype=np.float32, chunks=True)
+
+
+def _append(path: Path, f: h5py.File, part: Episode, start: int) -> None:
+    """Add `part`'s steps after the first `start` ones."""
+    images = f[IMAGES]
+    if set(part.views) != set(images):
+        raise DataError(f"{path}: a part of the episode has cameras {sorted(part.views)}, the first had "
+                        f"{sorted(images)}; every part needs the same cameras")
+    qvel = part.qvel if part.qvel is not None else np.zeros_like(part.qpos)
+    stop = start + part.num_steps
+    for dataset, data in [*((images[n], v) for n, v in part.views.items()),
+                          (f[QPOS], part.qpos), (f[QVEL], qvel), (f[ACTION], part.action)]:
+        if dataset.shape[1:] != data.shape[1:]:
+            raise DataError(f"{path}: a part of the episode has `{dataset.name}` rows of shape {data.shape[1:]}, "
+                            f"the first had {dataset.shape[1:]}; every part needs the same shapes")
+        dataset.resize(stop, axis=0)
+        dataset[start:stop] = data
 
 
 def read_episode(
@@ -58,54 +96,55 @@ def read_episode(
     instruction: str | None = None,
     embodiment: str | None = None,
     fps: float | None = None,
-    cameras: list[str] | None = None,
+    cameras: Mapping[str, Any] | None = None,
     frames: Sequence[int] | None = None,
 ) -> Episode:
-    """Load an episode; missing cameras become black, `frames` (indices) loads only those steps."""
-    path = Path(path)
-    with _open(path) as f:
-        try:
-            meta = _meta(path, f, embodiment)
-            inst = meta["instruction"] if meta["instruction"] is not None else instruction
-            if inst is None:
-                raise DataError(
-                    f"{path}: no `instruction` attribute (files from ACT's recorder have none); "
-                    "set data.instruction (or the source's `instruction`) to the task text"
-                )
-            names = list(cameras) if cameras is not None else list(get_embodiment(meta["embodiment"]).camera_names)
-            found = _match_cameras(path, f, names, meta["embodiment"])
-            order, inverse = _frame_selection(path, frames, meta["num_steps"])
-            views = {}
-            for name in names:
-                key = found.get(name)
-                views[name] = _read_images(path, f, key, order)[inverse] if key else None
-            ref = next(v for v in views.values() if v is not None)
-            views = {n: v if v is not None else np.zeros_like(ref) for n, v in views.items()}
-            qvel = _read(f, QVEL, order)[inverse] if QVEL in f else None
-            episode = Episode(
-                views=views,
-                qpos=_read(f, QPOS, order)[inverse],
-                action=_read(f, ACTION, order)[inverse],
-                instruction=inst,
-                embodiment=meta["embodiment"],
-                fps=meta["fps"] if fps is None or meta["fps_from_file"] else float(fps),
-                qvel=qvel,
-            )
-        except OSError as e:
-            raise DataError(f"{path}: cannot read the data ({e}); the file is corrupt, re-collect it") from e
-    return episode.validate(str(path))
+    """Load an episode file (only steps `frames` when given); views nothing feeds are black.
+
+    `cameras` ({view: image dataset name or [names]}) says which stored camera feeds each view; by default
+    the one named like the view or one of its aliases (`cam_high` for ALOHA's `top`).
+    """
+    return Hdf5Episode(Path(path), cameras).read(instruction, embodiment, fps, frames)
 
 
 def read_episode_meta(path: str | Path) -> dict[str, Any]:
     """Steps, cameras, instruction (or None), fps and embodiment of an episode, without its images."""
-    path = Path(path)
-    with _open(path) as f:
-        try:
-            meta = _meta(path, f, None)
-        except OSError as e:
-            raise DataError(f"{path}: cannot read the data ({e}); the file is corrupt, re-collect it") from e
+    meta = dict(Hdf5Episode(Path(path)).meta())
     meta.pop("fps_from_file")
+    meta["embodiment"] = meta["embodiment"] or "aloha"
     return meta
+
+
+class Hdf5Episode(EpisodeRef):
+    """An episode file in ACT's HDF5 layout (plus vidar's instruction / embodiment / fps attributes)."""
+
+    def __init__(self, path: Path, cameras: CameraMap | None = None) -> None:
+        super().__init__(cameras)
+        self.path = Path(path)
+
+    def __repr__(self) -> str:
+        return f"Hdf5Episode({str(self.path)!r})"
+
+    @property
+    def label(self) -> str:
+        return str(self.path)
+
+    def _load_meta(self) -> dict[str, Any]:
+        with _reading(self.path) as f:
+            return _meta(self.path, f)
+
+    def read_views(self, keys: Sequence[str], order: Any) -> dict[str, np.ndarray]:
+        with _reading(self.path) as f:
+            return {key: _read_images(self.path, f, key, order) for key in keys}
+
+    def read_signals(self, order: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        with _reading(self.path) as f:
+            qvel = _read(f, QVEL, order) if QVEL in f else None
+            return _read(f, QPOS, order), _read(f, ACTION, order), qvel
+
+    def fingerprint(self) -> str:
+        stat = self.path.stat()
+        return f"{self.path.resolve()}:{stat.st_size}:{stat.st_mtime_ns}"
 
 
 def list_episodes(root: str | Path) -> list[Path]:
@@ -127,16 +166,22 @@ def _natural_key(path: Path) -> list[Any]:
     return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", path.name)]
 
 
-def _open(path: Path) -> h5py.File:
-    """Open an HDF5 file for reading, turning a missing or corrupt file into DataError."""
+@contextmanager
+def _reading(path: Path) -> Iterator[h5py.File]:
+    """An HDF5 episode file open for reading; a missing, corrupt or truncated file is a DataError."""
     if not path.is_file():
         raise DataError(f"episode file {path} does not exist; check data.root or re-collect it")
     try:
-        return h5py.File(path, "r")
+        f = h5py.File(path, "r")
     except OSError as e:
         raise DataError(
             f"{path}: not a readable HDF5 file ({e}); it is corrupt or truncated, delete it and re-collect it"
         ) from e
+    try:
+        with f:
+            yield f
+    except OSError as e:
+        raise DataError(f"{path}: cannot read the data ({e}); the file is corrupt, re-collect it") from e
 
 
 def _attr(f: h5py.File, name: str) -> Any:
@@ -149,7 +194,7 @@ def _attr(f: h5py.File, name: str) -> Any:
     return value
 
 
-def _meta(path: Path, f: h5py.File, embodiment: str | None) -> dict[str, Any]:
+def _meta(path: Path, f: h5py.File) -> dict[str, Any]:
     """Check the layout (required datasets and their lengths) and return the episode's metadata."""
     for field in (ACTION, QPOS):
         if field not in f or not isinstance(f[field], h5py.Dataset):
@@ -175,11 +220,12 @@ def _meta(path: Path, f: h5py.File, embodiment: str | None) -> dict[str, Any]:
                 "the file is inconsistent, re-collect it"
             )
     fps = _attr(f, "fps")
-    name = _attr(f, "embodiment") or embodiment or "aloha"
-    try:
-        get_embodiment(name)
-    except DataError as e:
-        raise DataError(f"{path}: {e}") from None
+    embodiment = _attr(f, "embodiment")
+    if embodiment:
+        try:
+            get_embodiment(embodiment)
+        except DataError as e:
+            raise DataError(f"{path}: {e}") from None
     return {
         "num_steps": int(steps),
         "cameras": list(images.keys()),
@@ -187,40 +233,8 @@ def _meta(path: Path, f: h5py.File, embodiment: str | None) -> dict[str, Any]:
         "instruction": _attr(f, "instruction"),
         "fps": float(fps) if fps is not None else ACT_FPS,
         "fps_from_file": fps is not None,
-        "embodiment": name,
+        "embodiment": embodiment or None,
     }
-
-
-def _match_cameras(path: Path, f: h5py.File, names: list[str], embodiment: str) -> dict[str, str]:
-    """Map requested camera names to image datasets (by name or the embodiment's aliases)."""
-    keys = list(f[IMAGES].keys())
-    spec = get_embodiment(embodiment)
-    found = {}
-    for name in names:
-        cam = next((c for c in spec.cameras if c.name == name), None)
-        key = next((k for k in keys if (cam.matches(k) if cam else k == name)), None)
-        if key is not None:
-            found[name] = key
-    if not found:
-        raise DataError(
-            f"{path}: none of the cameras {', '.join(names)} is in `{IMAGES}` (it has: {', '.join(keys)}); "
-            "rename the datasets or pass cameras=[...]"
-        )
-    missing = [n for n in names if n not in found]
-    if missing:
-        log.debug("%s: cameras %s are missing and become black frames", path, ", ".join(missing))
-    return found
-
-
-def _frame_selection(path: Path, frames: Sequence[int] | None, steps: int) -> tuple[Any, Any]:
-    """Increasing unique indices to read, and how to expand them back to the requested order."""
-    if frames is None:
-        return slice(None), slice(None)
-    idx = np.asarray(frames, dtype=np.int64)
-    if idx.ndim != 1 or idx.size == 0 or idx.min() < 0 or idx.max() >= steps:
-        raise DataError(f"{path}: requested frames must be non-empty indices in [0, {steps}), got {list(frames)}")
-    order, inverse = np.unique(idx, return_inverse=True)
-    return order, inverse
 
 
 def _read_rows(ds: h5py.Dataset, order: Any) -> np.ndarray:
