@@ -5,7 +5,8 @@ defaults:
 
 run: ???             # a `python -m vidar train` run folder (holds config.yaml and video/<stage>/weights.safetensors)
 stage: null          # which stage's weights; null = the last stage of that run
-episode: null        # an HDF5 episode whose first frame conditions the video; null = the run's first target episode
+episode: null        # whose first frame conditions the video: an HDF5 episode file, or the index of one of
+                     # the run's target episodes (any format); null = the first
 instruction: null    # task text; null = the episode's instruction
 samples: 3           # K candidates, one batched call, seeds seed..seed+K-1
 seed: 0

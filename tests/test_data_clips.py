@@ -99,7 +99,7 @@ def test_short_episode_repeats_last_frame_and_logs_once(tmp_path, caplog):
 
 
 def test_dataset_errors(tmp_path):
-    with pytest.raises(DataError, match="no episode files"):
+    with pytest.raises(DataError, match="no episodes given"):
         ClipDataset([], num_frames=4, fps=10, height=H, width=W)
     path = indexed_episode(tmp_path / "a.hdf5", 10)
     with pytest.raises(DataError, match="num_frames"):
@@ -182,7 +182,7 @@ def test_datamodule_two_sources(tmp_path, caplog):
     with caplog.at_level(logging.WARNING, logger="vidar.data.datamodule"):
         single = VideoDataModule([{"root": str(tmp_path / "b")}], 3, 10, 12, 16, batch_size=2)
         single.setup()
-    assert single.val_set.store.files == single.train_sets[0].store.files
+    assert [e.label for e in single.val_set.store.episodes] == [e.label for e in single.train_sets[0].store.episodes]
     assert any("one episode" in r.getMessage() for r in caplog.records)
     with pytest.raises(DataError, match="weight"):
         VideoDataModule([{"root": "a", "weight": 1.0}, {"root": "b"}], 3, 10, 12, 16, batch_size=2)

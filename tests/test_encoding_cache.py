@@ -85,7 +85,7 @@ def test_the_key_changes_with_the_config_the_weights_and_the_data(tmp_path) -> N
     # a re-collected episode changes its clips' keys
     dataset = clips(tmp_path / "data")
     key = dataset[0]["clip_key"]
-    path = dataset.store.files[0]
+    path = dataset.store.episodes[0].path
     os.utime(path, ns=(path.stat().st_atime_ns, path.stat().st_mtime_ns + 1_000_000))
     assert clips(tmp_path / "data")[0]["clip_key"] != key
     assert dataset[1]["clip_key"] != key  # another start in the same file

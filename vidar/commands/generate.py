@@ -10,10 +10,11 @@ import torch
 from omegaconf import DictConfig
 
 from vidar.atomic import write_json
+from vidar.errors import ConfigError
 from vidar.data.embodiment import get_embodiment
-from vidar.data.hdf5 import list_episodes, read_episode
+from vidar.data.formats import EpisodeRef, as_episode
 from vidar.data.observation import aggregate, build_prompt
-from vidar.data.sources import target_source
+from vidar.data.sources import target_episodes
 from vidar.policies.frames import FrameDecoder
 from vidar.policies.vidar import build_reranker
 from vidar.rerank.base import Candidates
@@ -23,13 +24,25 @@ from vidar.video.io import to_uint8_frames, write_mp4, write_strip
 log = logging.getLogger(__name__)
 
 
+def conditioning_episode(episode: int | str | None, data: DictConfig) -> EpisodeRef:
+    """The episode whose first frame conditions the videos: an HDF5 file, or the index of a target episode."""
+    if episode is None or isinstance(episode, int):
+        episodes = target_episodes(data)
+        index = episode or 0
+        if not 0 <= index < len(episodes):
+            raise ConfigError(f"episode={index} is out of range: the run's target data holds {len(episodes)} "
+                              f"episodes (0-{len(episodes) - 1})")
+        return episodes[index]
+    return as_episode(Path(str(episode)).expanduser())
+
+
 def generate(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     """Write K candidate videos (mp4 + PNG strip), their scores and the chosen index into `run_dir`."""
     run = Path(cfg.run).expanduser()
     module, train_cfg = load_video(run, cfg.stage, cfg.get("device", "auto"), pretrained=cfg.get("pretrained"))
     d = train_cfg.data
-    episode_path = Path(cfg.episode) if cfg.episode else list_episodes(target_source(d)["root"])[0]
-    episode = read_episode(episode_path, instruction=cfg.instruction or d.get("instruction"))
+    source = conditioning_episode(cfg.episode, d)
+    episode = source.read(instruction=cfg.instruction or d.get("instruction"), frames=[0])
     spec = get_embodiment(episode.embodiment)
     first = aggregate({name: view[:1] for name, view in episode.views.items()}, spec, d.height, d.width)
     first = torch.from_numpy(first).permute(0, 3, 1, 2).float() / 127.5 - 1
@@ -51,7 +64,7 @@ def generate(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         frames = to_uint8_frames(video)
         outputs.append(str(write_mp4(run_dir / f"sample_seed{seed}.mp4", frames, d.fps)))
         write_strip(run_dir / f"sample_seed{seed}.png", frames)
-    summary = {"weights": str(video_stage_weights(run, train_cfg, cfg.stage)), "episode": str(episode_path),
+    summary = {"weights": str(video_stage_weights(run, train_cfg, cfg.stage)), "episode": source.label,
                "prompt": prompt, "seeds": seeds, "videos": outputs,
                "reranker": None if ranking is None else str(cfg.reranker.name),
                "scores": None if ranking is None else [float(s) for s in ranking.scores],

@@ -42,7 +42,7 @@ def stage_sources(name: str, stage: DictConfig, data: DictConfig) -> list[dict[s
             f"stage {name} trains on data.mixture, which is empty; list datasets in data.mixture "
             "or leave the stage out: stage=[finetune]"
         )
-    return [prepare_source(s) for s in mixture]
+    return [prepare_source(s, data) for s in mixture]
 
 
 def video_datamodule(sources: list[dict[str, Any]], cfg: DictConfig) -> VideoDataModule:
@@ -113,7 +113,7 @@ def train_idm(cfg: DictConfig, run_dir: Path) -> StageResult:
         [target_source(d)], height=d.height, width=d.width, batch_size=settings.get("batch_size", 32),
         num_workers=d.num_workers, val_episodes=d.val_episodes, stride=settings.get("stride", 1), seed=cfg.seed,
         embodiment=d.embodiment, augment=builders.plain(settings.get("augment")),
-        eval_sources={name: prepare_source(source) for name, source in (d.get("idm_eval") or {}).items()},
+        eval_sources={name: prepare_source(source, d) for name, source in (d.get("idm_eval") or {}).items()},
         episode_cache_mb=d.get("episode_cache_mb", 0),
     )
     result = run_stage(

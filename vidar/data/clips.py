@@ -1,4 +1,4 @@
-"""Datasets over episode files: video clips for the video model, single frames for the IDM."""
+"""Datasets over stored episodes (any format): video clips for the video model, single frames for the IDM."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import torch
 from torch.utils.data import Dataset
 
 from vidar.data.embodiment import get_embodiment
-from vidar.data.hdf5 import read_episode, read_episode_meta
+from vidar.data.formats import EpisodeRef, as_episode
 from vidar.data.observation import aggregate, build_prompt
 from vidar.errors import ConfigError, DataError
 
@@ -106,45 +106,42 @@ def to_model_range(frames: np.ndarray) -> torch.Tensor:
 
 
 class _EpisodeStore:
-    """Aggregated frames, actions, qpos and prompt of each file, read per item or from a bounded LRU cache.
+    """Aggregated frames, actions, qpos and prompt of each episode, read per item or from a bounded LRU cache.
 
-    With no budget (the default) every `load` reads only the requested steps from the file (one chunk per
-    frame), so a worker holds one item's frames. With `cache_bytes` > 0 whole aggregated episodes are kept,
-    least recently used dropped first, never more than the budget; episodes bigger than it are read per item.
-    Each DataLoader worker has its own store, so the budget counts per worker.
+    Episodes are EpisodeRefs of any format (a path is taken as an HDF5 episode file). With no budget (the
+    default) every `load` reads only the requested steps (one chunk per frame in HDF5, the frames around
+    them in a video), so a worker holds one item's frames. With `cache_bytes` > 0 whole aggregated episodes
+    are kept, least recently used dropped first, never more than the budget; episodes bigger than it are
+    read per item. Each DataLoader worker has its own store, so the budget counts per worker.
     """
 
     def __init__(
         self,
-        files: Sequence[Path],
+        episodes: Sequence[EpisodeRef | Path],
         height: int,
         width: int,
         instruction: str | None,
         embodiment: str,
         cache_bytes: int = 0,
     ) -> None:
-        if not files:
-            raise DataError("no episode files given; check data.root (list_episodes) or the source list")
-        self.files = [Path(p) for p in files]
+        if not episodes:
+            raise DataError("no episodes given; check data.root (open_episodes) or the source list")
+        self.episodes = [as_episode(e) for e in episodes]
         self.height, self.width = height, width
         self.instruction, self.embodiment, self.cache_bytes = instruction, embodiment, int(cache_bytes)
         get_embodiment(embodiment)
-        self.meta = [read_episode_meta(p) for p in self.files]
-        for path, meta in zip(self.files, self.meta):
+        self.meta = [e.meta() for e in self.episodes]
+        for episode, meta in zip(self.episodes, self.meta):
             if meta["instruction"] is None and instruction is None:
                 raise DataError(
-                    f"{path}: no `instruction` attribute (files from ACT's recorder have none); "
+                    f"{episode.label}: no `instruction` attribute (files from ACT's recorder have none); "
                     "set data.instruction (or the source's `instruction`) to the task text"
                 )
         self._cached: OrderedDict[int, tuple[np.ndarray, np.ndarray, np.ndarray, str]] = OrderedDict()
         self.cached_bytes = 0
         self._too_big_warned = False
-        self.fingerprints = [self._fingerprint(path) for path in self.files]
-
-    def _fingerprint(self, path: Path) -> str:
-        """What the aggregated frames of `path` depend on: the file (path, size, mtime) and the layout."""
-        stat = path.stat()
-        return f"{path.resolve()}:{stat.st_size}:{stat.st_mtime_ns}:{self.height}x{self.width}:{self.embodiment}"
+        layout = f"{self.height}x{self.width}:{self.embodiment}"
+        self.fingerprints = [f"{episode.fingerprint()}:{layout}" for episode in self.episodes]
 
     @property
     def cached_episodes(self) -> list[int]:
@@ -186,12 +183,12 @@ class _EpisodeStore:
             log.warning(
                 "%s: its aggregated frames take %.0f MB, more than the episode cache's %.0f MB per worker; "
                 "such episodes are read frame by frame (raise data.episode_cache_mb to cache them)",
-                self.files[i], frame_bytes / 2**20, self.cache_bytes / 2**20,
+                self.episodes[i].label, frame_bytes / 2**20, self.cache_bytes / 2**20,
             )
 
     def _read(self, i: int, indices: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
-        """Read (some steps of) file i and aggregate its views."""
-        ep = read_episode(self.files[i], instruction=self.instruction, embodiment=self.embodiment, frames=indices)
+        """Read (some steps of) episode i and aggregate its views."""
+        ep = self.episodes[i].read(instruction=self.instruction, embodiment=self.embodiment, frames=indices)
         spec = get_embodiment(ep.embodiment)
         frames = aggregate(ep.views, spec, self.height, self.width)
         return frames, ep.action, ep.qpos, build_prompt(spec, ep.instruction)
@@ -211,7 +208,7 @@ class ClipDataset(Dataset):
 
     def __init__(
         self,
-        files: list[Path],
+        episodes: Sequence[EpisodeRef | Path],
         num_frames: int,
         fps: float,
         height: int,
@@ -230,7 +227,7 @@ class ClipDataset(Dataset):
                 f"samples_per_episode={samples_per_episode}; fix data.num_frames / data.fps"
             )
         budget = episode_cache_bytes(episode_cache_mb, cache)
-        self.store = _EpisodeStore(files, height, width, instruction, embodiment, budget)
+        self.store = _EpisodeStore(episodes, height, width, instruction, embodiment, budget)
         self.num_frames, self.fps = num_frames, float(fps)
         self.samples_per_episode, self.seed = samples_per_episode, seed
         self.random_start = random_start
@@ -242,12 +239,12 @@ class ClipDataset(Dataset):
         self.epoch = epoch
 
     def __len__(self) -> int:
-        return len(self.store.files) * self.samples_per_episode
+        return len(self.store.episodes) * self.samples_per_episode
 
     def start_of(self, index: int) -> int:
         """Start frame of item `index`: random, or evenly spread fixed starts when random_start is False."""
-        file_idx, sample = divmod(index, self.samples_per_episode)
-        meta = self.store.meta[file_idx]
+        episode_idx, sample = divmod(index, self.samples_per_episode)
+        meta = self.store.meta[episode_idx]
         hi = max_clip_start(meta["num_steps"], meta["fps"], self.fps, self.num_frames)
         if self.random_start:
             draw = int(torch.randint(0, 2**31 - 1, ()).item())
@@ -260,21 +257,21 @@ class ClipDataset(Dataset):
     def __getitem__(self, index: int) -> dict:
         if not 0 <= index < len(self):
             raise IndexError(f"clip index {index} out of range for {len(self)} clips")
-        file_idx = index // self.samples_per_episode
-        meta = self.store.meta[file_idx]
+        episode_idx = index // self.samples_per_episode
+        meta = self.store.meta[episode_idx]
         steps, src_fps = meta["num_steps"], meta["fps"]
         start = self.start_of(index)
         positions = clip_positions(steps, src_fps, self.fps, self.num_frames, start)
         indices = clip_frame_indices(steps, src_fps, self.fps, self.num_frames, start)
         needed = clip_span(src_fps, self.fps, self.num_frames)
-        if steps < needed and file_idx not in self._warned:
-            self._warned.add(file_idx)
+        if steps < needed and episode_idx not in self._warned:
+            self._warned.add(episode_idx)
             log.warning(
                 "%s: %d steps is shorter than a clip (%d steps); the last frame and action are repeated",
-                self.store.files[file_idx], steps, needed,
+                self.store.episodes[episode_idx].label, steps, needed,
             )
         stored = blend_frames(positions, indices, steps)
-        frames, action, qpos, prompt = self.store.load(file_idx, stored)
+        frames, action, qpos, prompt = self.store.load(episode_idx, stored)
         frames, action, qpos = (resample(v, positions, stored) for v in (frames, action, qpos))
         return {
             "video": to_model_range(frames),
@@ -282,7 +279,7 @@ class ClipDataset(Dataset):
             "actions": torch.from_numpy(np.ascontiguousarray(action)),
             "qpos": torch.from_numpy(np.ascontiguousarray(qpos)),
             "frame_indices": torch.from_numpy(indices),
-            "clip_key": f"{self.store.fingerprints[file_idx]}|{','.join(f'{p:g}' for p in positions.tolist())}",
+            "clip_key": f"{self.store.fingerprints[episode_idx]}|{','.join(f'{p:g}' for p in positions.tolist())}",
         }
 
 
@@ -294,7 +291,7 @@ class FrameDataset(Dataset):
 
     def __init__(
         self,
-        files: list[Path],
+        episodes: Sequence[EpisodeRef | Path],
         height: int,
         width: int,
         embodiment: str = "aloha",
@@ -305,15 +302,15 @@ class FrameDataset(Dataset):
         if stride < 1:
             raise DataError(f"frame stride must be >= 1, got {stride}; fix the IDM data stride")
         budget = episode_cache_bytes(episode_cache_mb, cache)
-        self.store = _EpisodeStore(files, height, width, "", embodiment, budget)
+        self.store = _EpisodeStore(episodes, height, width, "", embodiment, budget)
         self.items = [(i, t) for i, m in enumerate(self.store.meta) for t in range(0, m["num_steps"], stride)]
 
     def __len__(self) -> int:
         return len(self.items)
 
     def __getitem__(self, index: int) -> dict:
-        file_idx, t = self.items[index]
-        frames, action, qpos, _ = self.store.load(file_idx, np.array([t]))
+        episode_idx, t = self.items[index]
+        frames, action, qpos, _ = self.store.load(episode_idx, np.array([t]))
         return {
             "frame": to_model_range(frames[0]),
             "action": torch.from_numpy(np.ascontiguousarray(action[0])),

@@ -8,7 +8,6 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import h5py
 import lightning as L
 import torch
 from torch import Tensor
@@ -16,17 +15,21 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
 from vidar.data.augment import AugmentedDataset, FrameAugment
 from vidar.data.clips import ClipDataset, FrameDataset, episode_cache_bytes
-from vidar.data.hdf5 import ACTION, list_episodes
+from vidar.data.formats import EpisodeRef, open_episodes
 from vidar.data.mixture import mixture_sampler
 from vidar.errors import DataError
 
 log = logging.getLogger(__name__)
 
-_SOURCE_KEYS = {"root", "instruction", "weight"}
+_SOURCE_KEYS = {"root", "instruction", "weight", "format", "cameras", "episodes"}
 
 
 def parse_sources(sources: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """Check data sources ({root, instruction?, weight?}) and fill in the optional keys."""
+    """Check data sources ({root, instruction?, weight?, format?, cameras?, episodes?}); fill in the optional keys.
+
+    `format` is auto (default), hdf5 or lerobot; `cameras` maps views to stored camera keys; `episodes`
+    selects episodes by index.
+    """
     if not sources:
         raise DataError("data.sources is empty; give at least one source like {root: data/sim}")
     parsed = []
@@ -38,18 +41,24 @@ def parse_sources(sources: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
             raise DataError(
                 f"data.sources[{i}] has unknown keys {sorted(unknown)}; allowed: {sorted(_SOURCE_KEYS)}"
             )
-        parsed.append(
-            {"root": str(source["root"]), "instruction": source.get("instruction"), "weight": source.get("weight")}
-        )
+        parsed.append({"root": str(source["root"]), **{key: source.get(key) for key in sorted(_SOURCE_KEYS - {"root"})}})
     given = [s["weight"] is not None for s in parsed]
     if any(given) and not all(given):
         raise DataError("give a `weight` to every entry of data.sources or to none (none = in proportion to size)")
     return parsed
 
 
-def split_files(sources: list[dict[str, Any]], val_episodes: int) -> tuple[list[list[Path]], list[Path]]:
-    """Episode files per source for training, and the last `val_episodes` of the first source for validation."""
-    train = [list_episodes(s["root"]) for s in sources]
+def source_episodes(source: Mapping[str, Any], embodiment: str = "aloha") -> list[EpisodeRef]:
+    """The episodes of a parsed source, in any format."""
+    return open_episodes(source["root"], source.get("format") or "auto", source.get("cameras"),
+                         source.get("episodes"), embodiment)
+
+
+def split_episodes(
+    sources: list[dict[str, Any]], val_episodes: int, embodiment: str = "aloha"
+) -> tuple[list[list[EpisodeRef]], list[EpisodeRef]]:
+    """Episodes per source for training, and the last `val_episodes` of the first source for validation."""
+    train = [source_episodes(s, embodiment) for s in sources]
     first = train[0]
     if val_episodes <= 0:
         return train, []
@@ -81,9 +90,11 @@ class _SourcesDataModule(L.LightningDataModule, ABC):
         val_episodes: int,
         seed: int,
         episode_cache_mb: float = 0.0,
+        embodiment: str = "aloha",
     ) -> None:
         super().__init__()
         self.sources = parse_sources(sources)
+        self.embodiment = embodiment
         self.batch_size, self.num_workers = batch_size, num_workers
         self.val_episodes, self.seed = val_episodes, seed
         episode_cache_bytes(episode_cache_mb)  # a bad budget fails here, before any file is listed
@@ -92,16 +103,16 @@ class _SourcesDataModule(L.LightningDataModule, ABC):
         self.val_set: Dataset | None = None
 
     @abstractmethod
-    def _build(self, files: list[Path], source: dict[str, Any], train: bool) -> Dataset:
+    def _build(self, episodes: list[EpisodeRef], source: dict[str, Any], train: bool) -> Dataset:
         """The dataset of one source."""
 
     def setup(self, stage: str | None = None) -> None:
         """List episodes, hold out validation files and build the datasets (once)."""
         if self.train_sets:
             return
-        train_files, val_files = split_files(self.sources, self.val_episodes)
-        self.train_sets = [self._build(f, s, train=True) for f, s in zip(train_files, self.sources)]
-        self.val_set = self._build(val_files, self.sources[0], train=False) if val_files else None
+        train, val = split_episodes(self.sources, self.val_episodes, self.embodiment)
+        self.train_sets = [self._build(e, s, train=True) for e, s in zip(train, self.sources)]
+        self.val_set = self._build(val, self.sources[0], train=False) if val else None
         sizes = [len(d) for d in self.train_sets]
         log.info("data: %s training items, %d validation items", sizes, len(self.val_set or []))
 
@@ -144,14 +155,14 @@ class VideoDataModule(_SourcesDataModule):
         embodiment: str = "aloha",
         episode_cache_mb: float = 0.0,
     ) -> None:
-        super().__init__(sources, batch_size, num_workers, val_episodes, seed, episode_cache_mb)
+        super().__init__(sources, batch_size, num_workers, val_episodes, seed, episode_cache_mb, embodiment)
         self.num_frames, self.fps, self.height, self.width = num_frames, fps, height, width
-        self.samples_per_episode, self.embodiment = samples_per_episode, embodiment
+        self.samples_per_episode = samples_per_episode
 
-    def _build(self, files: list[Path], source: dict[str, Any], train: bool) -> Dataset:
+    def _build(self, episodes: list[EpisodeRef], source: dict[str, Any], train: bool) -> Dataset:
         """Random-start clips for training, evenly spread fixed starts for validation."""
         return ClipDataset(
-            files, self.num_frames, self.fps, self.height, self.width,
+            episodes, self.num_frames, self.fps, self.height, self.width,
             instruction=source["instruction"], embodiment=self.embodiment,
             samples_per_episode=self.samples_per_episode, seed=self.seed, random_start=train,
             episode_cache_mb=self.episode_cache_mb,
@@ -181,8 +192,8 @@ class FrameDataModule(_SourcesDataModule):
         eval_sources: Mapping[str, Mapping[str, Any]] | None = None,
         episode_cache_mb: float = 0.0,
     ) -> None:
-        super().__init__(sources, batch_size, num_workers, val_episodes, seed, episode_cache_mb)
-        self.height, self.width, self.stride, self.embodiment = height, width, stride, embodiment
+        super().__init__(sources, batch_size, num_workers, val_episodes, seed, episode_cache_mb, embodiment)
+        self.height, self.width, self.stride = height, width, stride
         self.augment = FrameAugment.from_config(augment, embodiment)
         self.eval_sources = {str(name): dict(source) for name, source in (eval_sources or {}).items()}
         reserved = sorted(set(self.eval_sources) & {"train", "val"})
@@ -194,9 +205,9 @@ class FrameDataModule(_SourcesDataModule):
             raise DataError(f"IDM evaluation splits {missing} have no `root` folder; give data.idm_eval.NAME.root")
         self.eval_sets: dict[str, Dataset] = {}
 
-    def _build(self, files: list[Path], source: dict[str, Any], train: bool) -> Dataset:
-        """Every `stride`-th frame of the files; training items pass through `augment` ({color_jitter, flip})."""
-        dataset = FrameDataset(files, self.height, self.width, embodiment=self.embodiment, stride=self.stride,
+    def _build(self, episodes: list[EpisodeRef], source: dict[str, Any], train: bool) -> Dataset:
+        """Every `stride`-th frame of the episodes; training items pass through `augment` ({color_jitter, flip})."""
+        dataset = FrameDataset(episodes, self.height, self.width, embodiment=self.embodiment, stride=self.stride,
                                episode_cache_mb=self.episode_cache_mb)
         return AugmentedDataset(dataset, self.augment) if train and self.augment is not None else dataset
 
@@ -206,7 +217,7 @@ class FrameDataModule(_SourcesDataModule):
         if len(self.eval_sets) == len(self.eval_sources):
             return
         for name, source in self.eval_sources.items():
-            self.eval_sets[name] = self._build(list_episodes(source["root"]), source, train=False)
+            self.eval_sets[name] = self._build(source_episodes(source, self.embodiment), source, train=False)
         log.info("IDM evaluation splits: %s", {name: len(d) for name, d in self.eval_sets.items()})
 
     @property
@@ -236,7 +247,8 @@ class FrameDataModule(_SourcesDataModule):
         self.setup("fit")
         parts = []
         for dataset in self.train_sets:
-            actions = torch.cat([_read_actions(path, self.stride) for path in dataset.store.files])
+            store = getattr(dataset, "dataset", dataset).store  # AugmentedDataset wraps the plain one
+            actions = torch.cat([torch.from_numpy(e.actions()[:: self.stride]) for e in store.episodes])
             if actions.shape[0] != len(dataset):
                 raise DataError(
                     f"the training episodes hold {actions.shape[0]} actions but {len(dataset)} frames; "
@@ -244,12 +256,3 @@ class FrameDataModule(_SourcesDataModule):
                 )
             parts.append(actions)
         return torch.cat(parts)
-
-
-def _read_actions(path: Path, stride: int) -> Tensor:
-    """Every `stride`-th row of an episode file's action dataset, as float32 [T', D]."""
-    try:
-        with h5py.File(path, "r") as f:
-            return torch.from_numpy(f[ACTION][::stride]).float()
-    except (OSError, KeyError) as exc:
-        raise DataError(f"{path}: cannot read `{ACTION}` ({exc}); the file is corrupt, re-collect it") from exc

@@ -136,7 +136,7 @@ def detect_format(root: str | Path) -> str:
     if any(root.glob("*.hdf5")):
         return "hdf5"
     raise DataError(
-        f"data folder {root} holds neither ACT HDF5 episodes (*.hdf5) nor a LeRobot dataset ({LEROBOT_INFO}); "
+        f"data folder {root} holds no episodes: no ACT HDF5 files (*.hdf5) and no LeRobot dataset ({LEROBOT_INFO}); "
         f"collect demonstrations with `python -m vidar collect out={root}` or point data.root at a dataset"
     )
 

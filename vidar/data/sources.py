@@ -1,7 +1,8 @@
 """Data sources of a run: where episodes live, made on first use (synthetic or simulator demos).
 
 Library code (commands and policies both find a run's data through it): `prepare_source` turns a
-source node {root, instruction, weight, generate} into a plain dict, generating missing episodes.
+source node {root, instruction, weight, format, cameras, episodes, generate} into a plain dict,
+generating missing episodes.
 """
 
 from __future__ import annotations
@@ -49,21 +50,52 @@ def _generate(root: Path, generate: dict[str, Any]) -> None:
         raise ConfigError(f"data generate.kind={kind!r} is not one of {', '.join(GENERATORS)}")
 
 
-def prepare_source(source: DictConfig | dict) -> dict[str, Any]:
-    """A data source {root, instruction, weight}; a source with `generate` is made on first use."""
+SOURCE_KEYS = ("instruction", "weight", "format", "cameras", "episodes")
+"""What a source node may say besides its `root` and `generate` (see vidar.data.datamodule.parse_sources)."""
+
+
+def is_lerobot(root: Path, format: str | None) -> bool:
+    """Whether a source is a LeRobot dataset (said, or found): `generate` only makes HDF5 episodes, never into one."""
+    from vidar.data.formats import LEROBOT_INFO
+
+    if format == "lerobot" or (format in (None, "auto") and (root / LEROBOT_INFO).is_file()):
+        log.info("%s is a LeRobot dataset: its `generate` settings are not used (they make ACT HDF5 episodes)", root)
+        return True
+    return False
+
+
+def prepare_source(source: DictConfig | dict, data: DictConfig | None = None) -> dict[str, Any]:
+    """A data source {root, instruction, weight, format, cameras, episodes}; one with `generate` is made on first use.
+
+    With the run's `data` node given, a source that sets no `cameras` uses data.cameras.
+    """
     source = plain(source)
+    if data is not None and source.get("cameras") is None:
+        source["cameras"] = plain(data.get("cameras"))
     root = Path(str(source["root"])).expanduser()
     generate = source.get("generate")
-    if generate:
+    if generate and not is_lerobot(root, source.get("format")):
         generate_source(root, generate)
-    return {"root": str(root), "instruction": source.get("instruction"), "weight": source.get("weight")}
+    unknown = sorted(set(source) - {"root", "generate", *SOURCE_KEYS})
+    if unknown:
+        raise ConfigError(f"data source {root} has unknown keys {unknown}; allowed: root, generate, "
+                          f"{', '.join(SOURCE_KEYS)}")
+    return {"root": str(root), **{key: plain(source.get(key)) for key in SOURCE_KEYS}}
 
 
 def target_source(data: DictConfig) -> dict[str, Any]:
-    """The target demonstrations: data.root (+ data.generate, data.instruction)."""
-    return prepare_source(
-        {"root": data.root, "instruction": data.get("instruction"), "generate": data.get("generate")}
-    )
+    """The target demonstrations: data.root (+ data.generate, instruction, format, cameras, episodes)."""
+    return prepare_source({"root": data.root, "generate": data.get("generate"),
+                           **{key: data.get(key) for key in SOURCE_KEYS if key != "weight"}})
+
+
+def target_episodes(data: DictConfig) -> list[Any]:
+    """The target demonstrations as EpisodeRefs, in any format (made first when data.generate says how)."""
+    from vidar.data.formats import open_episodes
+
+    source = target_source(data)
+    return open_episodes(source["root"], source["format"] or "auto", source["cameras"], source["episodes"],
+                         data.get("embodiment") or "aloha")
 
 
 DEFAULT_CAMERA = (120, 160)
@@ -73,14 +105,14 @@ DEFAULT_CAMERA = (120, 160)
 def camera_size(data: DictConfig) -> tuple[int, int]:
     """(height, width) of the cameras in a run's target episodes: what a policy renders to match training.
 
-    Read from the first target episode file when there is one, else from the simulator's `data.generate`.
+    Read from the first target episode when there is one, else from the simulator's `data.generate`.
     """
-    from vidar.data.hdf5 import list_episodes, read_episode_meta
+    from vidar.data.formats import open_episodes
 
     root = Path(str(data.root)).expanduser()
-    files = list_episodes(root) if root.is_dir() else []
-    if files:
-        shapes = read_episode_meta(files[0]).get("image_shapes") or {}
+    episodes = open_episodes(root, data.get("format") or "auto") if root.is_dir() and any(root.iterdir()) else []
+    if episodes:
+        shapes = episodes[0].meta().get("image_shapes") or {}
         if shapes:
             height, width = next(iter(shapes.values()))[1:3]
             return int(height), int(width)

@@ -170,26 +170,27 @@ class VideoWriter:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.container = av.open(str(self.path), "w")
-        self.stream = self.container.add_stream(codec, rate=Fraction(fps).limit_denominator(1001), options=options)
+        self.rate = Fraction(fps).limit_denominator(1001)
+        self.stream = self.container.add_stream(codec, rate=self.rate, options=options)
         self.stream.width, self.stream.height, self.stream.pix_fmt = width, height, pix_fmt
         self.frames = 0
+        self.bytes = 0  # encoded so far (the file on disk lags behind the muxer's buffer)
 
     def write(self, frames: np.ndarray) -> None:
         """Append uint8 [N, H, W, 3] RGB frames."""
         av = _av()
         for frame in frames:
-            for packet in self.stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")):
-                self.container.mux(packet)
+            self._mux(self.stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")))
             self.frames += 1
 
-    def size_bytes(self) -> int:
-        """Bytes written to the file so far."""
-        return self.path.stat().st_size if self.path.exists() else 0
+    def _mux(self, packets: list[Any]) -> None:
+        for packet in packets:
+            self.bytes += packet.size
+            self.container.mux(packet)
 
     def close(self) -> None:
         """Flush the encoder and finish the file."""
-        for packet in self.stream.encode():
-            self.container.mux(packet)
+        self._mux(self.stream.encode())
         self.container.close()
 
     def info(self) -> dict[str, Any]:
@@ -198,7 +199,7 @@ class VideoWriter:
             "video.height": self.stream.height, "video.width": self.stream.width,
             "video.codec": self.stream.codec_context.codec.canonical_name,
             "video.pix_fmt": self.stream.pix_fmt, "video.is_depth_map": False,
-            "video.fps": _number(self.stream.rate),
+            "video.fps": _number(self.rate),
             "video.channels": 3, "has_audio": False,
         }
 
