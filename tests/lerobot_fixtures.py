@@ -10,11 +10,14 @@ columns as fixed-size or plain lists.
 from __future__ import annotations
 
 import json
+import os
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
 import av
+
+os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole configuration to stderr otherwise
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq

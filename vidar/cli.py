@@ -1,4 +1,4 @@
-"""`python -m vidar <command> [hydra overrides]`: train, generate, eval, collect, export, serve, list."""
+"""`python -m vidar <command> [hydra overrides]`: train, generate, eval, collect, convert, export, serve, list."""
 
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "generate": ("vidar.commands.generate:generate", "imagine videos from a trained run's video model"),
     "eval": ("vidar.commands.evaluate:evaluate", "run a policy in the MuJoCo ALOHA simulator"),
     "collect": ("vidar.commands.collect:collect", "record scripted demonstrations in the simulator"),
+    "convert": ("vidar.commands.convert:convert", "convert episodes between ACT HDF5 and LeRobot's dataset format"),
     "export": ("vidar.commands.export:export", "write a trained wan22 / hunyuan video model as a diffusers folder"),
     "serve": ("vidar.commands.serve:serve", "answer robots over websockets (openpi's protocol) with a policy"),
 }

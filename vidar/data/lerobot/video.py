@@ -50,6 +50,9 @@ class VideoReader:
                             "download it again") from e
         self.stream.thread_type = "AUTO" if threads != 1 else "SLICE"
         self.stream.codec_context.thread_count = threads
+        self.threads = threads
+        # our own converter to RGB: PyAV's shared one keeps a scaler whose threads a forked worker lacks
+        self.reformatter = av.video.reformatter.VideoReformatter()
         rate = self.stream.average_rate or self.stream.base_rate or 30
         self.frame_s = 1.0 / float(rate)
         self.gop_s = 0.0  # the longest keyframe distance seen: seeking closer than that gains nothing
@@ -65,8 +68,8 @@ class VideoReader:
         return float(frame.pts * self.stream.time_base)
 
     def _seek(self, t: float) -> None:
-        """Restart decoding at the keyframe at or before time `t`."""
-        target = max(int((t - 0.5 * self.frame_s) / self.stream.time_base), 0)
+        """Restart decoding at the keyframe at or before time `t` (a hair after it: float timestamps)."""
+        target = max(int((t + 0.01 * self.frame_s) / self.stream.time_base), 0)
         self.container.seek(target, backward=True, any_frame=False, stream=self.stream)
         self._frames = self.container.decode(self.stream)
         self._last = None
@@ -114,7 +117,7 @@ class VideoReader:
         if abs(current[0] - t) > tol:
             raise DataError(f"{self.path}: no frame within {tol * 1e3:.1f} ms of {t:.4f} s (nearest at "
                             f"{current[0]:.4f} s); its timestamps do not follow the dataset's fps, re-encode it")
-        return current[1].to_ndarray(format="rgb24")
+        return self.reformatter.reformat(current[1], format="rgb24", threads=self.threads).to_ndarray()
 
     def _short(self, t: float, last: float | None = None) -> DataError:
         held = "no frames" if last is None else f"frames up to {last:.3f} s"
@@ -123,7 +126,9 @@ class VideoReader:
                          "re-download it, or drop the episode")
 
 
-_readers: OrderedDict[tuple[int, str], VideoReader] = OrderedDict()
+_readers: dict[int, OrderedDict[str, VideoReader]] = {}
+"""Open readers by process: a forked worker must never close (or even drop) its parent's, whose decoder
+threads do not exist in the child (freeing one there waits for them forever)."""
 
 
 def open_reader(path: Path) -> VideoReader:
@@ -131,19 +136,17 @@ def open_reader(path: Path) -> VideoReader:
 
     Inside a DataLoader worker each decoder uses one thread (the workers already fill the cores).
     """
-    key = (os.getpid(), str(path))
-    reader = _readers.get(key)
+    readers = _readers.setdefault(os.getpid(), OrderedDict())
+    reader = readers.get(str(path))
     if reader is not None:
-        _readers.move_to_end(key)
+        readers.move_to_end(str(path))
         return reader
-    for stale in [k for k in _readers if k[0] != key[0]]:  # inherited from a parent over fork: not ours
-        _readers.pop(stale)
     from torch.utils.data import get_worker_info
 
     reader = VideoReader(path, threads=1 if get_worker_info() is not None else 0)
-    _readers[key] = reader
-    while len(_readers) > MAX_OPEN:
-        _readers.popitem(last=False)[1].close()
+    readers[str(path)] = reader
+    while len(readers) > MAX_OPEN:
+        readers.popitem(last=False)[1].close()
     return reader
 
 
