@@ -21,16 +21,23 @@ from vidar.data.lerobot import layout as L
 from vidar.data.lerobot.video import VideoWriter
 from vidar.errors import DataError
 
-STATS = ("min", "max", "mean", "std", "count")
+QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
+"""The quantiles LeRobot records for vector features (its QUANTILES normalisation, pi0.5's default, needs them)."""
 
 
 class _Stats:
-    """Running min / max / mean / std of a feature over rows (vectors, or image channels in [0, 1])."""
+    """Running min / max / mean / std of a feature over rows (vectors, or image channels in [0, 1]).
 
-    def __init__(self) -> None:
+    With `quantiles`, the rows are kept too (vectors only: a few floats per step) for LeRobot's q01...q99.
+    """
+
+    def __init__(self, quantiles: bool = False) -> None:
         self.count, self.sum, self.sq, self.min, self.max = 0, None, None, None, None
+        self.rows: list[np.ndarray] | None = [] if quantiles else None
 
     def add(self, rows: np.ndarray, axes: tuple[int, ...] = (0,)) -> None:
+        if self.rows is not None:
+            self.rows.append(rows.astype(np.float32))
         x = rows.astype(np.float64)
         n = int(np.prod([x.shape[a] for a in axes]))
         parts = (x.sum(axes), (x * x).sum(axes), x.min(axes), x.max(axes))
@@ -45,15 +52,21 @@ class _Stats:
         if other.sum is None:
             return
         if self.sum is None:
-            self.__dict__.update(other.__dict__)
+            keep = self.rows is not None
+            self.__dict__.update(other.__dict__, rows=list(other.rows or []) if keep else None)
             return
         self.sum, self.sq, self.count = self.sum + other.sum, self.sq + other.sq, self.count + other.count
         self.min, self.max = np.minimum(self.min, other.min), np.maximum(self.max, other.max)
+        if self.rows is not None and other.rows is not None:
+            self.rows.extend(other.rows)
 
     def as_dict(self, shape: tuple[int, ...] = ()) -> dict[str, list]:
         mean = self.sum / self.count
         std = np.sqrt(np.maximum(self.sq / self.count - mean * mean, 0.0))
         values = {"min": self.min, "max": self.max, "mean": mean, "std": std}
+        if self.rows is not None:
+            rows = np.concatenate(self.rows)
+            values |= {name: np.quantile(rows, q, axis=0) for name, q in QUANTILES.items()}
         out = {k: np.asarray(v).reshape(shape or np.shape(v)).tolist() for k, v in values.items()}
         return out | {"count": [self.count]}
 
@@ -110,7 +123,8 @@ class LeRobotWriter:
         self.tasks: dict[str, int] = {}
         self.episodes: list[dict[str, Any]] = []
         self.frames_total = 0
-        self.stats = {key: _Stats() for key in self._numeric_keys() + list(self.cameras)}
+        self.stats = {**{key: _Stats(quantiles=True) for key in self._numeric_keys()},
+                      **{key: _Stats() for key in self.cameras}}
         self._data_files = _Files(chunks_size)
         self._data: Any = None  # the open ParquetWriter
         self._data_bytes = 0
@@ -175,7 +189,7 @@ class LeRobotWriter:
                                                        if self.velocity else {})}
         row |= self._write_rows(index, task_index, signals, length)
         for key, values in signals.items():
-            stats = _Stats()
+            stats = _Stats(quantiles=True)
             stats.add(values)
             self.stats[key].merge(stats)
             row |= {f"stats/{key}/{name}": value for name, value in stats.as_dict().items()}
