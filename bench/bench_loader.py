@@ -9,11 +9,15 @@ them; a smooth moving pattern, so gzip has something to compress) and loads clip
 - `frames per clip`: the new default (episode_cache_mb 0), only each clip's frames read from the file;
 - `LRU N MB`: whole episodes kept up to N MB per worker (episode_cache_mb N).
 
+With `--ways formats` the same episodes are read from two formats instead, both per clip: the ACT HDF5
+files, and a LeRobot v3.0 folder converted from them with `vidar convert` (AV1, LeRobot's defaults:
+several episodes per parquet and per mp4, frames decoded by timestamp).
+
 Each way runs in a fresh process of its own (so no way inherits another's heap into its forked workers),
 over the same shuffled clips. Memory is sampled every 50 ms over the main process and its workers: the
 sum of RSS (shared pages counted once per process) and the sum of PSS (shared pages split between them).
 
-Run: python bench/bench_loader.py [--episodes 50 --steps 50 --batches 60 --root DIR]
+Run: python bench/bench_loader.py [--episodes 50 --steps 50 --batches 60 --root DIR] [--ways formats]
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ import numpy as np
 
 CAM_H, CAM_W, AGG_H, AGG_W = 480, 640, 720, 640  # a real ALOHA's cameras; the unified frame at full scale
 CAMS = ("top", "left_wrist", "right_wrist")
-STORED_FPS = 10.0  # what `vidar collect` stores (50 Hz / frame_stride 5)
+STORED_FPS = 10.0  # what `vidar collect` stores (50 Hz / frame_stride 5); --stored-fps changes it
 
 
 def frames(episode: int, camera: int, steps: int) -> np.ndarray:
@@ -51,7 +55,7 @@ def frames(episode: int, camera: int, steps: int) -> np.ndarray:
     return out
 
 
-def write_data(root: Path, episodes: int, steps: int) -> list[Path]:
+def write_data(root: Path, episodes: int, steps: int, fps: float = STORED_FPS) -> list[Path]:
     """The benchmark's episode files in `root` (made once, reused when already there)."""
     from vidar.data.episode import Episode
     from vidar.data.hdf5 import read_episode_meta, write_episode
@@ -80,10 +84,27 @@ def write_data(root: Path, episodes: int, steps: int) -> list[Path]:
         rng = np.random.default_rng(i)
         action = rng.normal(size=(steps, 14)).astype(np.float32)
         write_episode(path, Episode(views=views, qpos=action, action=action, instruction="transfer the cube",
-                                    fps=STORED_FPS))
+                                    fps=fps))
     if missing:
         print(f"  {time.perf_counter() - start:.0f} s", flush=True)
     return paths
+
+
+def lerobot_copy(root: Path) -> Path:
+    """The episodes of `root` as a LeRobot v3.0 dataset beside it (converted once with vidar convert, then reused)."""
+    from vidar.data.convert import convert
+
+    out = root.parent / f"{root.name}_lerobot"
+    if not (out / "meta" / "info.json").is_file():
+        start = time.perf_counter()
+        convert(root, out)
+        print(f"  converted to LeRobot v3.0 (AV1) in {time.perf_counter() - start:.0f} s: {out}", flush=True)
+    return out
+
+
+def disk_size(folder: Path) -> int:
+    """Bytes of the files under `folder`."""
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
 
 
 class MemorySampler(threading.Thread):
@@ -119,10 +140,10 @@ def run_way(args: argparse.Namespace) -> dict:
     from torch.utils.data import DataLoader
 
     from vidar.data.clips import ClipDataset
-    from vidar.data.hdf5 import list_episodes
+    from vidar.data.formats import open_episodes
 
-    files = list_episodes(args.root)[: args.episodes]
-    dataset = ClipDataset(files, args.num_frames, STORED_FPS, AGG_H, AGG_W, samples_per_episode=4,
+    episodes = open_episodes(args.root)[: args.episodes]
+    dataset = ClipDataset(episodes, args.num_frames, args.clip_fps, AGG_H, AGG_W, samples_per_episode=4,
                           episode_cache_mb=args.cache_mb)
     sampler = MemorySampler()
     sampler.start()
@@ -158,7 +179,11 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=60, help="batches loaded per way")
     parser.add_argument("--batch-size", type=int, default=2)
     parser.add_argument("--workers", type=int, default=4)
-    parser.add_argument("--num-frames", type=int, default=8, help="frames per clip (10 fps, the stored rate)")
+    parser.add_argument("--num-frames", type=int, default=8, help="frames per clip")
+    parser.add_argument("--clip-fps", type=float, default=10.0, help="clip rate")
+    parser.add_argument("--stored-fps", type=float, default=STORED_FPS, help="rate the episodes are stored at")
+    parser.add_argument("--ways", choices=["cache", "formats"], default="cache",
+                        help="cache: per-clip reads vs cached episodes (HDF5); formats: ACT HDF5 vs LeRobot v3.0")
     parser.add_argument("--lru-mb", type=float, default=512, help="budget of the bounded-cache way (MB per worker)")
     parser.add_argument("--root", help="folder for the episodes (kept; default: a temporary one, deleted)")
     parser.add_argument("--keep", action="store_true", help="keep a temporary --root")
@@ -173,21 +198,26 @@ def main() -> None:
     root = Path(args.root or tempfile.mkdtemp(prefix="vidar_bench_loader_"))
     root.mkdir(parents=True, exist_ok=True)
     try:
-        paths = write_data(root, args.episodes, args.steps)
+        paths = write_data(root, args.episodes, args.steps, args.stored_fps)
         disk = sum(p.stat().st_size for p in paths)
         episode_mb = args.steps * AGG_H * AGG_W * 3 / 2**20
         whole_mb = math.ceil(args.episodes * episode_mb * 1.05) + 1  # more than every episode: nothing dropped
         print(f"{args.episodes} episodes x {args.steps} steps x 3 cameras {CAM_W}x{CAM_H}: {disk / 1e9:.2f} GB on "
               f"disk; {episode_mb:.0f} MB per aggregated {AGG_W}x{AGG_H} episode; {args.workers} workers, "
-              f"{args.batches} batches of {args.batch_size} clips of {args.num_frames} frames, shuffled", flush=True)
-        ways = [("frames per clip (new default)", 0.0), (f"LRU {args.lru_mb:g} MB per worker", args.lru_mb),
-                ("whole episodes (old default)", float(whole_mb))]
+              f"{args.batches} batches of {args.batch_size} clips of {args.num_frames} frames at {args.clip_fps:g} fps "
+              f"from {args.stored_fps:g} Hz, shuffled", flush=True)
+        if args.ways == "formats":
+            ways = [("ACT HDF5 (gzip), frames per clip", 0.0, root), ("LeRobot v3.0 (AV1), frames per clip", 0.0,
+                                                                      lerobot_copy(root))]
+        else:
+            ways = [("frames per clip (new default)", 0.0, root), (f"LRU {args.lru_mb:g} MB per worker", args.lru_mb, root),
+                    ("whole episodes (old default)", float(whole_mb), root)]
         rows = []
-        for name, cache_mb in ways:
-            command = [sys.executable, __file__, "--child", "--root", str(root), "--episodes", str(args.episodes),
+        for name, cache_mb, folder in ways:
+            command = [sys.executable, __file__, "--child", "--root", str(folder), "--episodes", str(args.episodes),
                        "--batches", str(args.batches), "--batch-size", str(args.batch_size),
                        "--workers", str(args.workers), "--num-frames", str(args.num_frames),
-                       "--cache-mb", str(cache_mb)]
+                       "--clip-fps", str(args.clip_fps), "--cache-mb", str(cache_mb)]
             start, load = time.perf_counter(), os.getloadavg()[0]
             done = subprocess.run(command, capture_output=True, text=True, check=True)
             result = json.loads(done.stdout.strip().splitlines()[-1])
@@ -200,12 +230,15 @@ def main() -> None:
               "| peak RSS, largest worker (GB) | load |")
         print("|---|---|---|---|---|---|---|---|")
         for name, cache_mb, r in rows:
+            if args.ways == "formats":
+                name = f"{name} ({disk_size(root if 'HDF5' in name else lerobot_copy(root)) / 1e9:.2f} GB)"
             print(f"| {name} | {cache_mb:g} | {r['clips_per_s']:.2f} | {r['first_batch_s']:.1f} | "
                   f"{r['peak_rss'] / 1e9:.2f} | {r['peak_pss'] / 1e9:.2f} | {r['peak_worker_rss'] / 1e9:.2f} | "
                   f"{r['load'][0]:.1f} -> {r['load'][1]:.1f} |")
     finally:
         if temporary and not args.keep:
             shutil.rmtree(root, ignore_errors=True)
+            shutil.rmtree(root.parent / f"{root.name}_lerobot", ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -245,3 +245,20 @@ def test_corrupt_parquet_and_missing_metadata_are_errors_naming_the_file(tmp_pat
     (root / "meta/episodes.jsonl").write_text('{"episode_index": 0, "tasks": ["a"], "length": 5}\n')
     with pytest.raises(DataError, match="declares 2 episodes but the episode metadata lists 1"):
         open_episodes(root)
+
+
+def test_commands_find_lerobot_target_episodes_and_their_camera_size(tmp_path):
+    from omegaconf import OmegaConf
+
+    from vidar.commands.generate import conditioning_episode
+    from vidar.data.sources import camera_size
+
+    root = F.write_v3(tmp_path / "ds", [5, 7], SMALL)
+    data = OmegaConf.create({"root": str(root), "format": "auto", "generate": {"kind": "sim", "episodes": 2},
+                             "embodiment": "aloha", "cameras": None, "episodes": None, "instruction": None})
+    assert camera_size(data) == (48, 64)  # what the policy renders the simulator at
+    episode = conditioning_episode(1, data)  # `generate episode=1`; `generate` never writes into a LeRobot folder
+    assert episode.label.endswith("episode 1") and episode.read(frames=[0]).instruction == "insert the peg"
+    assert sorted(p.name for p in root.iterdir()) == ["data", "meta", "videos"]
+    with pytest.raises(ConfigError, match=r"episode=2 is out of range: .* 2 episodes"):
+        conditioning_episode(2, data)

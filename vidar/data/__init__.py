@@ -1,4 +1,4 @@
-"""Episodes, ACT-HDF5 io, the unified observation space, clip datasets, mixtures and datamodules.
+"""Episodes (ACT HDF5 and LeRobot formats), the unified observation space, clip datasets, mixtures, datamodules.
 
 The datamodules import Lightning, so they load on first use (`vidar.data.VideoDataModule`).
 """
@@ -8,6 +8,7 @@ from typing import Any
 from vidar.data.clips import ClipDataset, FrameDataset, clip_frame_indices, clip_span, max_clip_start, to_model_range
 from vidar.data.embodiment import ALOHA, EMBODIMENTS, CameraSpec, EmbodimentSpec, get_embodiment
 from vidar.data.episode import Episode
+from vidar.data.formats import EpisodeRef, detect_format, open_episodes
 from vidar.data.hdf5 import list_episodes, read_episode, read_episode_meta, write_episode
 from vidar.data.mixture import dataset_probabilities, mixture_sampler
 from vidar.data.observation import aggregate, build_prompt, layout, resize
@@ -20,6 +21,7 @@ __all__ = [
     "ClipDataset",
     "EmbodimentSpec",
     "Episode",
+    "EpisodeRef",
     "FrameDataModule",
     "FrameDataset",
     "VideoDataModule",
@@ -28,6 +30,7 @@ __all__ = [
     "clip_frame_indices",
     "clip_span",
     "dataset_probabilities",
+    "detect_format",
     "ensure_synthetic_dataset",
     "get_embodiment",
     "layout",
@@ -35,18 +38,19 @@ __all__ = [
     "make_synthetic_episode",
     "max_clip_start",
     "mixture_sampler",
+    "open_episodes",
     "parse_sources",
     "read_episode",
     "read_episode_meta",
     "render_views",
     "resize",
-    "split_files",
+    "split_episodes",
     "synthetic_trajectory",
     "to_model_range",
     "write_episode",
 ]
 
-_LAZY = {"FrameDataModule", "VideoDataModule", "parse_sources", "split_files"}
+_LAZY = {"FrameDataModule", "VideoDataModule", "parse_sources", "split_episodes"}
 
 
 def __getattr__(name: str) -> Any:

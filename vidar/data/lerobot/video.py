@@ -30,7 +30,7 @@ def _av() -> Any:
     try:
         import av
     except ImportError:
-        raise DataError("reading or writing LeRobot videos needs PyAV: pip install 'av>=14,<20'") from None
+        raise DataError("reading or writing LeRobot videos needs PyAV: pip install 'av>=14,<19'") from None
     return av
 
 
