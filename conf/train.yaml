@@ -9,6 +9,7 @@ defaults:
   - callbacks: sim_eval
   - logger: csv
   - _self_
+  - experiment: null # a named experiment (conf/experiment/): experiment=idm_table4 reproduces one row in one command
 
 target: all          # what to train: video | idm | all
 seed: 0

@@ -62,3 +62,19 @@ def test_evaluation_splits_are_validated_by_name_without_augmentation(tmp_path: 
         FrameDataModule([{"root": str(tmp_path / "target")}], 48, 32, 4, eval_sources={"val": {"root": "x"}})
     with pytest.raises(DataError, match="no `root`"):
         FrameDataModule([{"root": str(tmp_path / "target")}], 48, 32, 4, eval_sources={"bg": {}})
+
+
+def test_training_episodes_can_be_validated_unaugmented_as_split_train(tmp_path: Path) -> None:
+    ensure_synthetic_dataset(tmp_path / "target", episodes=4, num_steps=8, seed=1, height=24, width=32)
+    ensure_synthetic_dataset(tmp_path / "extra", episodes=2, num_steps=6, seed=5, height=24, width=32, style=1)
+    datamodule = FrameDataModule(
+        [{"root": str(tmp_path / "target")}, {"root": str(tmp_path / "extra")}], 48, 32, batch_size=4,
+        augment={"color_jitter": 0.5}, val_train_episodes=2,
+        eval_sources={"other": {"root": str(tmp_path / "extra")}},
+    )
+    assert datamodule.val_names == ["val", "train", "other"]
+    check = datamodule.val_dataloader()[1].dataset
+    assert len(check) == 16  # the first 2 training episodes of the target, 8 frames each
+    assert [e.label for e in check.store.episodes] == [e.label for e in datamodule.train_sets[0].dataset.store.episodes[:2]]
+    assert torch.equal(check[3]["frame"], check[3]["frame"])  # not jittered
+    assert [len(d) for d in datamodule.train_sets] == [24, 12]  # the extra source is trained on too

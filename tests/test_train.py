@@ -221,3 +221,23 @@ def test_weights_from_a_gathered_state_dict_store_tied_weights_once_and_reload(t
     for (name, a), b in zip(model.state_dict().items(), other.state_dict().values()):
         assert torch.equal(a, b), name
     assert other.text_encoder.encoder.embed_tokens.weight is other.text_encoder.shared.weight
+
+
+def test_the_idm_table4_experiment_stops_at_the_accuracy_threshold(compose_config, tmp_path):
+    # the named experiment with its data swapped for tiny synthetic episodes: it must end at the first
+    # validation once idm/train_accuracy passes the threshold (-1 here), and run on without one (1.01)
+    from vidar.data.synthetic import ensure_synthetic_dataset
+
+    ensure_synthetic_dataset(tmp_path / "data", episodes=3, num_steps=40)
+    small = [f"data.root={tmp_path / 'data'}", "data.generate=null",
+             "data.idm_eval=null", "data.val_episodes=1", "idm.train.max_steps=12", "idm.optim.warmup_steps=2",
+             "trainer.max_steps=-1",
+             "trainer.val_check_interval=4", "idm.train.val_train_episodes=1", "callbacks.checkpoint.every_n_train_steps=4"]
+    stopped = train(compose_config("experiment=idm_table4", *small, "callbacks.reached_95_percent.stopping_threshold=-1"),
+                    tmp_path / "stopped")
+    assert stopped["idm"]["global_step"] == 4
+    metrics = next((tmp_path / "stopped/idm").rglob("metrics.csv")).read_text().splitlines()[0]
+    assert "idm/train_accuracy" in metrics
+    full = train(compose_config("experiment=idm_table4", *small, "callbacks.reached_95_percent.stopping_threshold=1.01"),
+                 tmp_path / "full")
+    assert full["idm"]["global_step"] == 12

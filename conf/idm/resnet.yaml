@@ -12,6 +12,8 @@ train:
   max_steps: 150
   batch_size: 16
   stride: 1          # use every `stride`-th frame of each episode
+  val_train_episodes: 0  # also validate this many training episodes (idm/train_accuracy: the paper's 95% criterion)
+  extra_data: []     # more sources the IDM trains on next to the target ([{root, generate, ...}], mixed by size)
   augment:
     color_jitter: 0.2  # brightness / contrast / saturation strength; 0 turns it off
     flip: false        # mirror frames and swap the arms (vidar.data.augment)

@@ -94,10 +94,12 @@ def train_video(cfg: DictConfig, run_dir: Path) -> list[StageResult]:
 
 
 def train_idm(cfg: DictConfig, run_dir: Path) -> StageResult:
-    """Train the inverse dynamics model on the target demonstrations; score it on every split (idm/metrics.json).
+    """Train the inverse dynamics model on the target demonstrations (and `idm.train.extra_data`, mixed in
+    proportion to size); score it on every split (idm/metrics.json).
 
     The splits are the training episodes, the held-out target episodes (`val`) and each named source of
     `data.idm_eval` (e.g. held-out clean, `unseen_background` and `randomized` simulator episodes).
+    `idm.train.val_train_episodes` also validates that many training episodes (`idm/train_accuracy`).
     """
     from vidar.idm.module import IDMModule
 
@@ -109,12 +111,13 @@ def train_idm(cfg: DictConfig, run_dir: Path) -> StageResult:
     spec = get_embodiment(d.embodiment)
     module = IDMModule(model, lr=optim.get("lr", 5e-4), warmup_steps=optim.get("warmup_steps", 6000),
                        weight_decay=optim.get("weight_decay", 1e-2), gripper_indices=spec.gripper_indices)
+    extra = [prepare_source(source, d) for source in settings.get("extra_data") or []]
     datamodule = FrameDataModule(
-        [target_source(d)], height=d.height, width=d.width, batch_size=settings.get("batch_size", 32),
+        [target_source(d), *extra], height=d.height, width=d.width, batch_size=settings.get("batch_size", 32),
         num_workers=d.num_workers, val_episodes=d.val_episodes, stride=settings.get("stride", 1), seed=cfg.seed,
         embodiment=d.embodiment, augment=builders.plain(settings.get("augment")),
         eval_sources={name: prepare_source(source, d) for name, source in (d.get("idm_eval") or {}).items()},
-        episode_cache_mb=d.get("episode_cache_mb", 0),
+        episode_cache_mb=d.get("episode_cache_mb", 0), val_train_episodes=settings.get("val_train_episodes", 0),
     )
     result = run_stage(
         "idm", module, datamodule, run_dir / "idm",

@@ -175,6 +175,8 @@ class FrameDataModule(_SourcesDataModule):
     `eval_sources` names extra held-out splits ({name: {root}}, e.g. `unseen_background`): each is
     validated next to the target's own held-out episodes (`val`), and `split_datasets()` gives
     every split, the training one included, for the final summary (`vidar.idm.evaluate`).
+    `val_train_episodes` > 0 also validates the first that many training episodes, unaugmented, as split
+    `train` (`idm/train_accuracy`: the paper's stopping criterion, 95%, can then end training).
     """
 
     def __init__(
@@ -191,9 +193,12 @@ class FrameDataModule(_SourcesDataModule):
         augment: Mapping[str, Any] | None = None,
         eval_sources: Mapping[str, Mapping[str, Any]] | None = None,
         episode_cache_mb: float = 0.0,
+        val_train_episodes: int = 0,
     ) -> None:
         super().__init__(sources, batch_size, num_workers, val_episodes, seed, episode_cache_mb, embodiment)
         self.height, self.width, self.stride = height, width, stride
+        self.val_train_episodes = int(val_train_episodes)
+        self.train_check: Dataset | None = None
         self.augment = FrameAugment.from_config(augment, embodiment)
         self.eval_sources = {str(name): dict(source) for name, source in (eval_sources or {}).items()}
         reserved = sorted(set(self.eval_sources) & {"train", "val"})
@@ -204,6 +209,7 @@ class FrameDataModule(_SourcesDataModule):
         if missing:
             raise DataError(f"IDM evaluation splits {missing} have no `root` folder; give data.idm_eval.NAME.root")
         self.eval_sets: dict[str, Dataset] = {}
+        self._splits_ready = False
 
     def _build(self, episodes: list[EpisodeRef], source: dict[str, Any], train: bool) -> Dataset:
         """Every `stride`-th frame of the episodes; training items pass through `augment` ({color_jitter, flip})."""
@@ -214,23 +220,32 @@ class FrameDataModule(_SourcesDataModule):
     def setup(self, stage: str | None = None) -> None:
         """The target's train / val split, and every episode of each evaluation split (once)."""
         super().setup(stage)
-        if len(self.eval_sets) == len(self.eval_sources):
+        if self._splits_ready:
             return
+        self._splits_ready = True
+        if self.val_train_episodes > 0:
+            plain = getattr(self.train_sets[0], "dataset", self.train_sets[0])  # without augmentation
+            self.train_check = self._build(plain.store.episodes[: self.val_train_episodes], self.sources[0], train=False)
         for name, source in self.eval_sources.items():
             self.eval_sets[name] = self._build(source_episodes(source, self.embodiment), source, train=False)
         log.info("IDM evaluation splits: %s", {name: len(d) for name, d in self.eval_sets.items()})
 
     @property
     def val_names(self) -> list[str]:
-        """The name of each validation dataloader, in order: `val` (when held out), then the evaluation splits."""
+        """The name of each validation dataloader, in order: `val` (when held out), `train` (when checked), then
+        the evaluation splits."""
         self.setup("fit")
-        return (["val"] if self.val_set is not None else []) + list(self.eval_sets)
+        return [name for name, _ in self._validated()]
+
+    def _validated(self) -> list[tuple[str, Dataset]]:
+        """(name, dataset) of every validation split: val, train (when checked), then the evaluation splits."""
+        first = [("val", self.val_set), ("train", self.train_check)]
+        return [(name, d) for name, d in first if d is not None] + list(self.eval_sets.items())
 
     def val_dataloader(self) -> DataLoader | list:
         """The held-out target episodes, then one loader per evaluation split."""
         self.setup("fit")
-        sets = ([self.val_set] if self.val_set is not None else []) + list(self.eval_sets.values())
-        loaders = [self._loader(d, shuffle=False) for d in sets]
+        loaders = [self._loader(d, shuffle=False) for _, d in self._validated()]
         return loaders[0] if len(loaders) == 1 else loaders
 
     def split_datasets(self) -> dict[str, Dataset]:

@@ -1,0 +1,102 @@
+"""Issue 13, part 1: the IDM in the paper's regime, one `experiment=idm_table4*` command per row.
+
+Runs (in this order, cheapest and most telling first; each in ROOT/runs/<name>, resumable: run the script
+again with the same ROOT and finished runs are skipped, an interrupted one resumes from its checkpoint):
+
+  resnet_72x64, midm_72x64 (lambda 3e-3)            Table 4 at the default aggregated 72x64 frame
+  resnet_bg_72x64, midm_bg_72x64                    trained on clean + randomized backgrounds
+  midm_72x64_l{1e-1,1e-2,1e-3,1e-4}                 the lambda table
+  resnet_180x160, midm_180x160                      the simulator's full aggregated frame
+
+Each trains until idm/train_accuracy (8 training episodes, unaugmented) reaches 95% or 30,000 steps,
+then scores every split (idm/metrics.json). After each run the summary ROOT/idm_summary.{csv,md,png} is
+rewritten from every finished run (`python -m vidar.idm.sweep`), and ROOT/progress.md lists each run's
+state: steps done, the last validation's accuracies, wall time so far.
+
+Run: python bench/idm_regime.py --root /work/exp/idm_regime [--only resnet_72x64,midm_72x64] [--steps N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+RUNS: dict[str, list[str]] = {
+    "resnet_72x64": ["experiment=idm_table4", "idm=resnet"],
+    "midm_72x64": ["experiment=idm_table4", "idm=midm", "idm.mask_weight=3e-3"],
+    "resnet_bg_72x64": ["experiment=idm_table4_backgrounds", "idm=resnet"],
+    "midm_bg_72x64": ["experiment=idm_table4_backgrounds", "idm=midm", "idm.mask_weight=3e-3"],
+    **{f"midm_72x64_l{lam}": ["experiment=idm_table4", "idm=midm", f"idm.mask_weight={lam}"]
+       for lam in ("1e-1", "1e-2", "1e-3", "1e-4")},
+    "resnet_180x160": ["experiment=idm_table4", "idm=resnet", "data.height=180", "data.width=160"],
+    "midm_180x160": ["experiment=idm_table4", "idm=midm", "idm.mask_weight=3e-3", "data.height=180", "data.width=160"],
+}
+
+
+def last_validation(run: Path) -> dict[str, str]:
+    """The last logged row holding a validation accuracy in the run's metrics.csv (empty if none yet)."""
+    rows: list[dict[str, str]] = []
+    for path in sorted((run / "idm").glob("version_*/metrics.csv")):
+        with path.open() as handle:
+            rows += [r for r in csv.DictReader(handle) if r.get("idm/train_accuracy")]
+    return rows[-1] if rows else {}
+
+
+def progress(root: Path, seconds: dict[str, float]) -> str:
+    """A markdown table of every run's state."""
+    lines = ["| run | state | step | acc. train (8 ep.) | acc. val | acc. clean | acc. unseen_background | "
+             "acc. randomized | wall time this session (min) |", "|---|---|---|---|---|---|---|---|---|"]
+    for name in RUNS:
+        run = root / "runs" / name
+        state = "done" if (run / "idm" / "metrics.json").is_file() else ("started" if run.exists() else "not started")
+        row = last_validation(run)
+
+        def pct(key: str) -> str:
+            return f"{100 * float(row[key]):.1f}%" if row.get(key) else "-"
+
+        lines.append(f"| {name} | {state} | {row.get('step', '-')} | {pct('idm/train_accuracy')} | "
+                     f"{pct('idm/val_accuracy')} | {pct('idm/clean_accuracy')} | "
+                     f"{pct('idm/unseen_background_accuracy')} | {pct('idm/randomized_accuracy')} | "
+                     f"{seconds.get(name, 0) / 60:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--root", type=Path, default=Path("/work/exp/idm_regime"))
+    parser.add_argument("--only", help="comma-separated run names (default: all, in order)")
+    parser.add_argument("--steps", type=int, help="override the 30,000-step ceiling")
+    args = parser.parse_args()
+    root = args.root.resolve()
+    names = args.only.split(",") if args.only else list(RUNS)
+    unknown = sorted(set(names) - set(RUNS))
+    if unknown:
+        sys.exit(f"unknown runs {unknown}; choose from {', '.join(RUNS)}")
+    seconds: dict[str, float] = {}
+    for name in names:
+        run = root / "runs" / name
+        if (run / "idm" / "metrics.json").is_file():
+            continue
+        command = [sys.executable, "-m", "vidar", "train", *RUNS[name], f"hydra.run.dir={run}", f"data.cache={root}/data"]
+        if args.steps:
+            command.append(f"idm.train.max_steps={args.steps}")
+        print("$ " + " ".join(shlex.quote(c) for c in command), flush=True)
+        start = time.perf_counter()
+        done = subprocess.run(command)
+        seconds[name] = time.perf_counter() - start
+        (root / "progress.md").write_text(progress(root, seconds))
+        if done.returncode != 0:
+            sys.exit(f"{name} failed (exit {done.returncode}); rerun to resume it")
+        finished = [str(root / "runs" / n) for n in RUNS if (root / "runs" / n / "idm" / "metrics.json").is_file()]
+        subprocess.run([sys.executable, "-m", "vidar.idm.sweep", *finished, "--out", str(root)], check=True)
+    (root / "progress.md").write_text(progress(root, seconds))
+    print((root / "progress.md").read_text())
+
+
+if __name__ == "__main__":
+    main()
