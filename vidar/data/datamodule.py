@@ -5,7 +5,6 @@ from __future__ import annotations
 import logging
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
 import lightning as L
@@ -15,13 +14,14 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
 from vidar.data.augment import AugmentedDataset, FrameAugment
 from vidar.data.clips import ClipDataset, FrameDataset, episode_cache_bytes
-from vidar.data.formats import EpisodeRef, open_episodes
+from vidar.data.formats import EpisodeRef
 from vidar.data.mixture import mixture_sampler
+from vidar.data.sources import SOURCE_KEYS, source_episodes
 from vidar.errors import DataError
 
 log = logging.getLogger(__name__)
 
-_SOURCE_KEYS = {"root", "instruction", "weight", "format", "cameras", "episodes"}
+_SOURCE_KEYS = {"root", *SOURCE_KEYS}
 
 
 def parse_sources(sources: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
@@ -46,12 +46,6 @@ def parse_sources(sources: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     if any(given) and not all(given):
         raise DataError("give a `weight` to every entry of data.sources or to none (none = in proportion to size)")
     return parsed
-
-
-def source_episodes(source: Mapping[str, Any], embodiment: str = "aloha") -> list[EpisodeRef]:
-    """The episodes of a parsed source, in any format."""
-    return open_episodes(source["root"], source.get("format") or "auto", source.get("cameras"),
-                         source.get("episodes"), embodiment)
 
 
 def split_episodes(

@@ -73,13 +73,13 @@ def prepare_source(source: DictConfig | dict, data: DictConfig | None = None) ->
     if data is not None and source.get("cameras") is None:
         source["cameras"] = plain(data.get("cameras"))
     root = Path(str(source["root"])).expanduser()
-    generate = source.get("generate")
-    if generate and not is_lerobot(root, source.get("format")):
-        generate_source(root, generate)
     unknown = sorted(set(source) - {"root", "generate", *SOURCE_KEYS})
     if unknown:
         raise ConfigError(f"data source {root} has unknown keys {unknown}; allowed: root, generate, "
                           f"{', '.join(SOURCE_KEYS)}")
+    generate = source.get("generate")
+    if generate and not is_lerobot(root, source.get("format")):
+        generate_source(root, generate)
     return {"root": str(root), **{key: plain(source.get(key)) for key in SOURCE_KEYS}}
 
 
@@ -89,13 +89,17 @@ def target_source(data: DictConfig) -> dict[str, Any]:
                            **{key: data.get(key) for key in SOURCE_KEYS if key != "weight"}})
 
 
-def target_episodes(data: DictConfig) -> list[Any]:
-    """The target demonstrations as EpisodeRefs, in any format (made first when data.generate says how)."""
+def source_episodes(source: dict[str, Any], embodiment: str = "aloha") -> list[Any]:
+    """The episodes of a prepared source as EpisodeRefs, in any format."""
     from vidar.data.formats import open_episodes
 
-    source = target_source(data)
-    return open_episodes(source["root"], source["format"] or "auto", source["cameras"], source["episodes"],
-                         data.get("embodiment") or "aloha")
+    return open_episodes(source["root"], source.get("format") or "auto", source.get("cameras"),
+                         source.get("episodes"), embodiment)
+
+
+def target_episodes(data: DictConfig) -> list[Any]:
+    """The target demonstrations as EpisodeRefs (made first when data.generate says how)."""
+    return source_episodes(target_source(data), data.get("embodiment") or "aloha")
 
 
 DEFAULT_CAMERA = (120, 160)
