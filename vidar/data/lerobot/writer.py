@@ -36,29 +36,27 @@ class _Stats:
         self.rows: list[np.ndarray] | None = [] if quantiles else None
 
     def add(self, rows: np.ndarray, axes: tuple[int, ...] = (0,)) -> None:
+        """Count `rows`, reduced over `axes` (the rows; for images also height and width)."""
         if self.rows is not None:
             self.rows.append(rows.astype(np.float32))
         x = rows.astype(np.float64)
         n = int(np.prod([x.shape[a] for a in axes]))
-        parts = (x.sum(axes), (x * x).sum(axes), x.min(axes), x.max(axes))
-        if self.sum is None:
-            self.sum, self.sq, self.min, self.max = parts
-        else:
-            self.sum, self.sq = self.sum + parts[0], self.sq + parts[1]
-            self.min, self.max = np.minimum(self.min, parts[2]), np.maximum(self.max, parts[3])
-        self.count += n
+        self._combine(n, x.sum(axes), (x * x).sum(axes), x.min(axes), x.max(axes))
 
     def merge(self, other: _Stats) -> None:
-        if other.sum is None:
-            return
-        if self.sum is None:
-            keep = self.rows is not None
-            self.__dict__.update(other.__dict__, rows=list(other.rows or []) if keep else None)
-            return
-        self.sum, self.sq, self.count = self.sum + other.sum, self.sq + other.sq, self.count + other.count
-        self.min, self.max = np.minimum(self.min, other.min), np.maximum(self.max, other.max)
+        """Count everything `other` counted."""
+        if other.sum is not None:
+            self._combine(other.count, other.sum, other.sq, other.min, other.max)
         if self.rows is not None and other.rows is not None:
             self.rows.extend(other.rows)
+
+    def _combine(self, n: int, total: np.ndarray, sq: np.ndarray, low: np.ndarray, high: np.ndarray) -> None:
+        if self.sum is None:
+            self.sum, self.sq, self.min, self.max = total, sq, low, high
+        else:
+            self.sum, self.sq = self.sum + total, self.sq + sq
+            self.min, self.max = np.minimum(self.min, low), np.maximum(self.max, high)
+        self.count += n
 
     def as_dict(self, shape: tuple[int, ...] = ()) -> dict[str, list]:
         mean = self.sum / self.count
