@@ -118,3 +118,32 @@ def test_x_prediction_turns_the_data_estimate_into_a_velocity():
             torch.testing.assert_close(v, expected)
     with pytest.raises(ConfigError, match="prediction"):
         TinyDiT(prediction="eps", **kwargs)
+
+
+def test_imagined_frame_error_is_per_generated_frame_and_exact_on_known_differences():
+    from vidar.video.metrics import imagined_frame_error
+
+    real = torch.zeros(2, 4, 3, 8, 8)
+    imagined = real.clone()
+    imagined[:, 0] = 1.0  # the conditioning frame is not judged
+    imagined[:, 2] = 0.2  # off by 0.1 of the full range everywhere: L1 0.1, PSNR 20 dB
+    error = imagined_frame_error(real, imagined)
+    assert len(error["l1"]) == 3
+    torch.testing.assert_close(torch.tensor(error["l1"]), torch.tensor([0.0, 0.1, 0.0]))
+    torch.testing.assert_close(torch.tensor(error["psnr"]), torch.tensor([100.0, 20.0, 100.0]))
+    with pytest.raises(ValueError, match="must both be"):
+        imagined_frame_error(real, imagined[:, :3])
+
+
+def test_validation_logs_the_imagined_frames_error_against_the_real_ones(compose_config, tmp_path):
+    import json
+
+    from vidar.commands.train import train
+
+    train(compose_config("target=video", "stage=[finetune]", "video.val_samples=1"), tmp_path)
+    written = sorted((tmp_path / "video/finetune/samples").glob("step*_error.json"))
+    assert written, "no imagined-frame error written"
+    error = json.loads(written[-1].read_text())
+    assert len(error["psnr"]) == 3 and all(0 < p <= 100 for p in error["psnr"])  # 4-frame clips: 3 imagined
+    logged = next((tmp_path / "video/finetune").rglob("metrics.csv")).read_text().splitlines()[0]
+    assert "val/imagined_psnr" in logged and "val/imagined_l1" in logged

@@ -11,6 +11,7 @@ import lightning as L
 import torch
 from torch import Tensor
 
+from vidar.atomic import write_json
 from vidar.backbones.base import Backbone, TextCondition
 from vidar.training.checks import require_finite_loss
 from vidar.training.distributed import clip_gradients, sharded
@@ -19,6 +20,7 @@ from vidar.video import flow
 from vidar.video.cache import EncodingCache
 from vidar.video.pipeline import VideoPipeline
 from vidar.video.io import to_uint8_frames, write_mp4, write_strip
+from vidar.video.metrics import imagined_frame_error
 
 log = logging.getLogger(__name__)
 
@@ -165,7 +167,8 @@ class VideoDiffusionModule(L.LightningModule):
         return self.pipeline(steps, guidance_scale, shift)(first_frames, prompts, num_frames, seeds)
 
     def write_samples(self, batch: dict[str, Any]) -> list[Path]:
-        """Imagine the first `val_samples` clips of a batch; save mp4 (real | imagined) and a PNG strip.
+        """Imagine the first `val_samples` clips of a batch; save mp4 (real | imagined), a PNG strip, and the
+        imagined frames' per-frame L1 / PSNR against the real ones (logged as val/imagined_l1, val/imagined_psnr).
 
         Under a sharded strategy every rank calls this with its own batch (the same number of clips on each,
         so the ranks run the same forward passes); rank 0 writes its samples.
@@ -178,6 +181,9 @@ class VideoDiffusionModule(L.LightningModule):
         self.eval()
         imagined = self.generate(real[:, 0], batch["prompt"][:n], num_frames=real.shape[1], seeds=[0])[:, 0]
         self.train(was_training)
+        error = imagined_frame_error(real, imagined.to(real))  # against the expert's real future frames
+        self.log("val/imagined_l1", sum(error["l1"]) / len(error["l1"]), batch_size=n)
+        self.log("val/imagined_psnr", sum(error["psnr"]) / len(error["psnr"]), batch_size=n)
         if not self.trainer.is_global_zero:
             return []
         folder = Path(self.hparams.sample_dir or Path(self.trainer.default_root_dir) / "samples")
@@ -187,5 +193,7 @@ class VideoDiffusionModule(L.LightningModule):
             stem = folder / f"step{self.global_step:06d}_{i}"
             written.append(write_mp4(stem.with_suffix(".mp4"), frames, self.hparams.fps))
             written.append(write_strip(stem.with_suffix(".png"), frames))
-        log.info("wrote %d validation samples to %s", n, folder)
+        write_json(folder / f"step{self.global_step:06d}_error.json", {"step": self.global_step, "clips": n, **error})
+        log.info("wrote %d validation samples to %s (imagined frames: L1 %.4f, PSNR %.2f dB)", n, folder,
+                 sum(error["l1"]) / len(error["l1"]), sum(error["psnr"]) / len(error["psnr"]))
         return written
