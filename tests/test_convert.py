@@ -13,7 +13,7 @@ import pytest
 import lerobot_fixtures as F
 from vidar.commands.train import train
 from vidar.data.convert import convert
-from vidar.data.datamodule import VideoDataModule
+from vidar.data.datamodule import FrameDataModule, VideoDataModule
 from vidar.data.formats import detect_format, open_episodes
 from vidar.data.synthetic import ensure_synthetic_dataset
 from vidar.errors import ConfigError, DataError
@@ -142,7 +142,7 @@ def test_convert_command_line(act, tmp_path, run_cli):
     assert again.returncode == 2 and "already exists and is not empty" in again.stderr
 
 
-def test_an_act_and_a_lerobot_source_mix_in_one_pre_training_run(act, tmp_path, compose_config):
+def test_an_act_and_a_lerobot_source_mix_in_one_pre_training_run_and_score_an_idm(act, tmp_path, compose_config):
     lerobot = F.write_v3(tmp_path / "lerobot", [30, 25], episodes_per_file=2)
     datamodule = VideoDataModule([{"root": str(act)}, {"root": str(lerobot), "format": "lerobot"}], num_frames=4,
                                  fps=10, height=48, width=32, batch_size=4, val_episodes=0, samples_per_episode=2)
@@ -150,6 +150,8 @@ def test_an_act_and_a_lerobot_source_mix_in_one_pre_training_run(act, tmp_path, 
     assert [len(d) for d in datamodule.train_sets] == [6, 4]
     prompts = {item["prompt"].rsplit(": ", 1)[1] for d in datamodule.train_sets for item in d}
     assert prompts == {"move the two arms", "pick the cube", "insert the peg"}
+    frames = FrameDataModule([{"root": str(act)}], 48, 32, batch_size=4, eval_sources={"lr": {"root": str(lerobot)}})
+    assert frames.val_names == ["val", "lr"] and len(frames.val_dataloader()[1].dataset) == 55  # an IDM split too
     cfg = compose_config("target=video", "stage=[pretrain]",
                          f"data.mixture=[{{root:'{act}'}},{{root:'{lerobot}',format:lerobot}}]")
     summary = train(cfg, tmp_path / "run")
