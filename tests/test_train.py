@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -241,3 +242,31 @@ def test_the_idm_table4_experiment_stops_at_the_accuracy_threshold(compose_confi
     full = train(compose_config("experiment=idm_table4", *small, "callbacks.reached_95_percent.stopping_threshold=1.01"),
                  tmp_path / "full")
     assert full["idm"]["global_step"] == 12
+
+
+def test_the_fewshot_experiment_fine_tunes_on_the_selected_episodes_with_and_without_pre_training(
+        compose_config, tmp_path):
+    from conftest import TINY
+    from vidar.commands.train import stage_sources, video_datamodule
+    from vidar.data.synthetic import ensure_synthetic_dataset
+
+    ensure_synthetic_dataset(tmp_path / "target", episodes=6, num_steps=40)
+    ensure_synthetic_dataset(tmp_path / "other", episodes=2, num_steps=40, seed=7, style=1)
+    small = [f"data.root={tmp_path / 'target'}", "data.generate=null", "data.episodes=[0,1,4,5]", "data.val_episodes=2",
+             f"data.mixture=[{{root:'{tmp_path / 'other'}'}}]", "callbacks.aloha_eval=null", "video.val_samples=1",
+             "trainer.val_check_interval=2", "stage.finetune.max_steps=2",
+             "trainer.max_steps=-1"]
+    tiny = [o for o in TINY if not o.startswith("data.mixture")]  # the experiment brings its own mixture
+    cfg = compose_config(*tiny, "experiment=fewshot", *small, tiny=False)
+    datamodule = video_datamodule(stage_sources("finetune", cfg.stage.finetune, cfg.data), cfg)
+    datamodule.setup("fit")
+    labels = [e.label for e in datamodule.train_sets[0].store.episodes + datamodule.val_set.store.episodes]
+    assert [Path(label).name for label in labels] == ["episode_0000.hdf5", "episode_0001.hdf5",
+                                                      "episode_0004.hdf5", "episode_0005.hdf5"]  # N = 2, 2 held out
+    pretrained = train(compose_config(*tiny, "experiment=fewshot", *small, "stage.pretrain.max_steps=2", tiny=False),
+                       tmp_path / "pretrained")
+    assert [s["name"] for s in pretrained["video"]] == ["pretrain", "finetune"]
+    none = train(compose_config(*tiny, "experiment=fewshot", *small, "stage=[finetune]", tiny=False), tmp_path / "none")
+    assert [s["name"] for s in none["video"]] == ["finetune"] and none["video"][0]["global_step"] == 2
+    logged = next((tmp_path / "none/video/finetune").rglob("metrics.csv")).read_text().splitlines()[0]
+    assert "val/imagined_psnr" in logged and "val/loss" in logged

@@ -1,0 +1,70 @@
+"""Issue 13, part 2: embodied pre-training vs none, fine-tuning on N = 4, 8 and 16 target demonstrations.
+
+Each row is one `python -m vidar train experiment=fewshot ...` command (printed before it runs), in
+ROOT/runs/n<N>_<none|pretrained>; rerunning the script with the same ROOT skips finished runs and
+resumes an interrupted one. The held-out target episodes (seeds 16-19) are the same for every N. The
+table ROOT/fewshot.md has, per run, the fine-tuning stage's last held-out flow loss (val/loss), the
+imagined frames' error against the expert's real future frames (val/imagined_psnr, val/imagined_l1) and
+the Vidar policy's simulator success rate (10 episodes, decoded by the IDM of --idm-run).
+
+Run: python bench/fewshot.py --root /work/exp/fewshot --idm-run /work/exp/idm_regime/runs/midm_72x64
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+HELD_OUT = [16, 17, 18, 19]
+
+
+def last_logged(run: Path, key: str) -> str:
+    """The last value of `key` in the fine-tuning stage's metrics.csv, formatted (- when none yet)."""
+    values = []
+    for path in sorted((run / "video" / "finetune").glob("version_*/metrics.csv")):
+        with path.open() as handle:
+            values += [row[key] for row in csv.DictReader(handle) if row.get(key)]
+    return f"{float(values[-1]):.4g}" if values else "-"
+
+
+def success(run: Path) -> str:
+    summary = run / "train_summary.json"
+    if not summary.is_file():
+        return "-"
+    rates = [e for e in json.loads(summary.read_text())["evaluations"] if e["stage"] == "finetune"]
+    return f"{rates[-1]['success_rate']:.2f} ({rates[-1]['episodes']} ep.)" if rates else "-"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--root", type=Path, default=Path("/work/exp/fewshot"))
+    parser.add_argument("--idm-run", type=Path, required=True, help="a trained IDM run: the policy's decoder")
+    parser.add_argument("--n", default="4,8,16", help="target demonstrations per run")
+    args = parser.parse_args()
+    root = args.root.resolve()
+    rows = ["| N | pre-training | val/loss | val/imagined_psnr (dB) | val/imagined_l1 | success rate |",
+            "|---|---|---|---|---|---|"]
+    for n in (int(x) for x in args.n.split(",")):
+        episodes = ",".join(str(i) for i in [*range(n), *HELD_OUT])
+        for pretrained in (False, True):
+            run = root / "runs" / f"n{n}_{'pretrained' if pretrained else 'none'}"
+            command = [sys.executable, "-m", "vidar", "train", "experiment=fewshot", f"data.episodes=[{episodes}]",
+                       f"data.cache={root}/data", f"callbacks.aloha_eval.idm_run={args.idm_run.resolve()}",
+                       f"hydra.run.dir={run}", *(["stage.pretrain.max_steps=2000"] if pretrained else ["stage=[finetune]"])]
+            if not (run / "train_summary.json").is_file():
+                print("$ " + " ".join(shlex.quote(c) for c in command), flush=True)
+                subprocess.run(command, check=True)
+            rows.append(f"| {n} | {'yes' if pretrained else 'no'} | {last_logged(run, 'val/loss')} | "
+                        f"{last_logged(run, 'val/imagined_psnr')} | {last_logged(run, 'val/imagined_l1')} | "
+                        f"{success(run)} |")
+            (root / "fewshot.md").write_text("\n".join(rows) + "\n")
+    print((root / "fewshot.md").read_text())
+
+
+if __name__ == "__main__":
+    main()
