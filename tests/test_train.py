@@ -43,7 +43,7 @@ def test_target_all_trains_idm_then_video_and_writes_validation_videos(compose_c
     summary = train(compose_config("stage=[finetune]"), tmp_path)
     assert summary["idm"]["global_step"] == 2
     samples = sorted((tmp_path / "video/finetune/samples").iterdir())
-    assert {p.suffix for p in samples} == {".mp4", ".png"}
+    assert {p.suffix for p in samples} == {".mp4", ".png", ".json"}  # videos, strips, the imagined frames' error
     metrics = (tmp_path / "video/finetune/version_0/metrics.csv").read_text()
     assert "train/loss" in metrics
 
