@@ -10,11 +10,11 @@ import torch
 from omegaconf import DictConfig
 
 from vidar.atomic import write_json
-from vidar.errors import ConfigError
 from vidar.data.embodiment import get_embodiment
 from vidar.data.formats import EpisodeRef, as_episode
 from vidar.data.observation import aggregate, build_prompt
 from vidar.data.sources import target_episodes
+from vidar.errors import ConfigError
 from vidar.policies.frames import FrameDecoder
 from vidar.policies.vidar import build_reranker
 from vidar.rerank.base import Candidates
