@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import stat
 from pathlib import Path
 
 import h5py
@@ -108,6 +111,13 @@ def test_convert_never_writes_into_existing_data_and_leaves_nothing_when_it_fail
     with pytest.raises(ConfigError, match="already exists and is not empty"):
         convert(act, tmp_path / "taken")
     assert (tmp_path / "taken" / "mine.txt").read_text() == "keep me"
+    old = os.umask(0o022)
+    try:
+        convert(act, tmp_path / "shared")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "shared").stat().st_mode) == 0o755  # not the temp folder's private 0700
+    shutil.rmtree(tmp_path / "shared")
     with pytest.raises(ConfigError, match="already is a hdf5 dataset"):
         convert(act, tmp_path / "x", to="hdf5")
     # an episode with other cameras half way: an error naming it, and no output or partial folder left

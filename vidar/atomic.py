@@ -17,11 +17,20 @@ from pathlib import Path
 from typing import Any
 
 
-def plain_file_mode() -> int:
-    """The mode `open(path, "w")` gives a new file under the current umask."""
+def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
-    return 0o666 & ~mask
+    return mask
+
+
+def plain_file_mode() -> int:
+    """The mode `open(path, "w")` gives a new file under the current umask."""
+    return 0o666 & ~_umask()
+
+
+def plain_dir_mode() -> int:
+    """The mode `mkdir` gives a new folder under the current umask (not `mkdtemp`'s private 0700)."""
+    return 0o777 & ~_umask()
 
 
 @contextmanager

@@ -11,6 +11,7 @@ interrupted conversion leaves nothing behind, and an existing folder is never wr
 from __future__ import annotations
 
 import logging
+import os
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -19,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from vidar.atomic import plain_dir_mode
 from vidar.data.embodiment import get_embodiment
 from vidar.data.episode import Episode
 from vidar.data.formats import EpisodeRef, detect_format, open_episodes
@@ -67,6 +69,7 @@ def convert(
                                 video_files_size_in_mb=video_files_size_in_mb)
         else:
             steps = _to_hdf5(episodes, work, instruction, embodiment, part_steps)
+        os.chmod(work, plain_dir_mode())  # a lab's group can read the new dataset as any folder it makes
         if out.exists():
             out.rmdir()  # empty, checked above
         work.rename(out)
