@@ -2,10 +2,13 @@
 
 Each row is one `python -m vidar train experiment=fewshot ...` command (printed before it runs), in
 ROOT/runs/n<N>_<none|pretrained>; rerunning the script with the same ROOT skips finished runs and
-resumes an interrupted one. The held-out target episodes (seeds 16-19) are the same for every N. The
-table ROOT/fewshot.md has, per run, the fine-tuning stage's last held-out flow loss (val/loss), the
-imagined frames' error against the expert's real future frames (val/imagined_psnr, val/imagined_l1) and
-the Vidar policy's simulator success rate (10 episodes, decoded by the IDM of --idm-run).
+resumes an interrupted one. The held-out target episodes (seeds 16-19) are the same for every N.
+Pre-training does not see the target (stage pretrain trains on data.mixture only), so it is run once:
+the first pre-trained row trains it, the others start from a copy of its finished video/pretrain folder
+(its weights and stage.json; PRETRAINING_SOURCE names where it came from). The table ROOT/fewshot.md
+has, per run, the fine-tuning stage's last held-out flow loss (val/loss), the imagined frames' error
+against the expert's real future frames (val/imagined_psnr, val/imagined_l1) and the Vidar policy's
+simulator success rate and reward stages (--episodes episodes, decoded by the IDM of --idm-run).
 
 Run: python bench/fewshot.py --root /work/exp/fewshot --idm-run /work/exp/idm_regime/runs/midm_72x64
 """
@@ -16,6 +19,7 @@ import argparse
 import csv
 import json
 import shlex
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -32,12 +36,26 @@ def last_logged(run: Path, key: str) -> str:
     return f"{float(values[-1]):.4g}" if values else "-"
 
 
-def success(run: Path) -> str:
-    summary = run / "train_summary.json"
-    if not summary.is_file():
-        return "-"
-    rates = [e for e in json.loads(summary.read_text())["evaluations"] if e["stage"] == "finetune"]
-    return f"{rates[-1]['success_rate']:.2f} ({rates[-1]['episodes']} ep.)" if rates else "-"
+def success(run: Path) -> tuple[str, str]:
+    """The fine-tuned policy's success rate (with its episode count) and reward-stage rates, from eval/."""
+    latest = sorted((run / "video" / "finetune").glob("eval/step_*/results.json"))
+    if not latest:
+        return "-", "-"
+    results = json.loads(latest[-1].read_text())
+    stages = ", ".join(f"{v:.2f}" for _, v in sorted(results["stage_rates"].items()))
+    return f"{results['success_rate']:.2f} ({results['episodes']} ep.)", stages
+
+
+def share_pretraining(source: Path | None, run: Path) -> None:
+    """Start `run` from `source`'s finished pre-training stage (the same mixture, seed and steps)."""
+    done = run / "video" / "pretrain" / "weights.safetensors"
+    if source is None or done.exists() or not (source / "weights.safetensors").is_file():
+        return
+    target = run / "video" / "pretrain"
+    target.mkdir(parents=True, exist_ok=True)
+    for name in ("stage.json", "weights.safetensors"):  # the weights last: a half copy is never "finished"
+        shutil.copy2(source / name, target / name)
+    (target / "PRETRAINING_SOURCE").write_text(f"{source}\n")
 
 
 def main() -> None:
@@ -45,23 +63,31 @@ def main() -> None:
     parser.add_argument("--root", type=Path, default=Path("/work/exp/fewshot"))
     parser.add_argument("--idm-run", type=Path, required=True, help="a trained IDM run: the policy's decoder")
     parser.add_argument("--n", default="4,8,16", help="target demonstrations per run")
+    parser.add_argument("--episodes", type=int, default=10, help="simulator episodes of the policy per run")
     args = parser.parse_args()
     root = args.root.resolve()
-    rows = ["| N | pre-training | val/loss | val/imagined_psnr (dB) | val/imagined_l1 | success rate |",
-            "|---|---|---|---|---|---|"]
+    rows = ["| N | pre-training | val/loss | val/imagined_psnr (dB) | val/imagined_l1 | success rate | "
+            "reward stages 1-4 |", "|---|---|---|---|---|---|---|"]
+    pretrained_once: Path | None = None
     for n in (int(x) for x in args.n.split(",")):
         episodes = ",".join(str(i) for i in [*range(n), *HELD_OUT])
         for pretrained in (False, True):
             run = root / "runs" / f"n{n}_{'pretrained' if pretrained else 'none'}"
             command = [sys.executable, "-m", "vidar", "train", "experiment=fewshot", f"data.episodes=[{episodes}]",
                        f"data.cache={root}/data", f"callbacks.aloha_eval.idm_run={args.idm_run.resolve()}",
-                       f"hydra.run.dir={run}", *(["stage.pretrain.max_steps=2000"] if pretrained else ["stage=[finetune]"])]
+                       f"callbacks.aloha_eval.episodes={args.episodes}", f"hydra.run.dir={run}",
+                       *(["stage.pretrain.max_steps=2000"] if pretrained else ["stage=[finetune]"])]
+            if pretrained:
+                share_pretraining(pretrained_once, run)
             if not (run / "train_summary.json").is_file():
                 print("$ " + " ".join(shlex.quote(c) for c in command), flush=True)
                 subprocess.run(command, check=True)
+            if pretrained and pretrained_once is None:
+                pretrained_once = run / "video" / "pretrain"
+            rate, stages = success(run)
             rows.append(f"| {n} | {'yes' if pretrained else 'no'} | {last_logged(run, 'val/loss')} | "
                         f"{last_logged(run, 'val/imagined_psnr')} | {last_logged(run, 'val/imagined_l1')} | "
-                        f"{success(run)} |")
+                        f"{rate} | {stages} |")
             (root / "fewshot.md").write_text("\n".join(rows) + "\n")
     print((root / "fewshot.md").read_text())
 

@@ -146,13 +146,20 @@ def test_checkpoint_reloads_and_validation_writes_mask_pictures(tmp_path: Path) 
         val_check_interval=2, check_val_every_n_epoch=None, limit_val_batches=1, num_sanity_val_steps=0,
     )
     trainer.fit(module, datamodule=datamodule)
-    picture = tmp_path / "run" / "masks" / "step2.png"
+    picture = tmp_path / "run" / "masks" / "step2_val.png"
     assert picture.is_file()
     with Image.open(picture) as image:
         assert image.size == (3 * W + 4, 2 * H + 3)
     assert "idm/train_mask" in trainer.callback_metrics
+    # the logged coverage is the fraction of pixels the hard mask passed on the validated batch
+    val_frames = next(iter(datamodule.val_dataloader()))["frame"]
+    module.model.eval()
+    with torch.no_grad():
+        passed = module.model(val_frames).aux["hard_mask"].mean()
+    torch.testing.assert_close(trainer.callback_metrics["idm/val_mask_coverage"], passed)
+    assert 0.0 < float(passed) < 1.0
 
-    frames = next(iter(datamodule.val_dataloader()))["frame"][:3]
+    frames = val_frames[:3]
     expected = module.model.predict(frames)
     reloaded = IDMModule.load_from_checkpoint(checkpoint.last_model_path, model=MaskedIDM(width=8), weights_only=True)
     torch.testing.assert_close(reloaded.model.predict(frames), expected)
@@ -180,8 +187,16 @@ def test_train_idm_scores_every_named_split_in_metrics_json(compose_config, cach
     assert metrics["accuracy"] == metrics["splits"]["val"]["accuracy"]
     for split in metrics["splits"].values():
         assert 0 <= split["accuracy"] <= 1 and split["l1"] > 0 and len(split["l1_per_joint"]) == 14
+        assert 0 < split["mask_coverage"] <= 1  # starts open (open_bias 1): most pixels pass
     assert "right_gripper" in metrics["l1_per_joint"]
-    assert (tmp_path / "idm" / "masks").is_dir()
+    # the mask of every split: validation pictures along the way and one at the end, 4 frames each
+    masks = tmp_path / "idm" / "masks"
+    assert sorted(p.name for p in masks.glob("step*")) == ["step2_other_style.png", "step2_val.png"]
+    for split in ("train", "val", "other_style"):
+        with Image.open(masks / f"final_{split}.png") as image:
+            rows = min(4, metrics["splits"][split]["items"])  # frames spread over the split, distinct
+            assert image.size == (3 * cfg.data.width + 4, rows * (cfg.data.height + 1) + 1)
     # each split is also validated through the logger
     logged = (next((tmp_path / "idm").rglob("metrics.csv"))).read_text().splitlines()[0]
     assert "idm/val_accuracy" in logged and "idm/other_style_accuracy" in logged and "idm/other_style_l1" in logged
+    assert "idm/other_style_mask_coverage" in logged

@@ -24,8 +24,10 @@ def test_lambda_multirun_writes_one_summary_over_its_runs(run_cli, tmp_path: Pat
     assert {Path(r["run"]).name for r in rows} == {"0", "1"}
     for row in rows:
         assert 0 <= float(row["accuracy/val"]) <= 1 and float(row["l1/train"]) > 0
+        assert 0 <= float(row["mask/val"]) <= 1
     table = (tmp_path / "idm_summary.md").read_text().splitlines()
     assert table[0].startswith("| idm | lambda | acc. train | acc. val |") and len(table) == 4
+    assert "| mask train | mask val |" in table[0]
     # summarising again by hand, into another folder, gives the same table
     main([str(tmp_path), "--out", str(tmp_path / "again")])
     assert (tmp_path / "again" / "idm_summary.md").read_text().splitlines() == table

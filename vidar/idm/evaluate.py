@@ -13,6 +13,7 @@ from torch.utils.data import DataLoader, Dataset
 from vidar.atomic import write_json
 from vidar.data.embodiment import EmbodimentSpec
 from vidar.idm.base import InverseDynamics
+from vidar.idm.masks import hard_mask, mask_panel, save_mask_panel
 from vidar.idm.metrics import action_metrics
 
 log = logging.getLogger(__name__)
@@ -20,26 +21,63 @@ log = logging.getLogger(__name__)
 
 @torch.no_grad()
 def split_metrics(model: InverseDynamics, dataset: Dataset, spec: EmbodimentSpec, batch_size: int) -> dict[str, Any]:
-    """The paper's accuracy (and each half of it), L1 and per-joint L1 of `model` over every item of `dataset`."""
+    """The paper's accuracy (and each half of it), L1 and per-joint L1 of `model` over every item of `dataset`.
+
+    A masked model's figures also hold `mask_coverage`: the mean fraction of pixels its hard mask lets
+    through to the regressor.
+    """
     device = next(model.parameters()).device
-    preds, targets = [], []
-    for batch in DataLoader(dataset, batch_size=batch_size, shuffle=False):
-        preds.append(model.predict(batch["frame"].to(device)).cpu())
-        targets.append(batch["action"].float())
+    preds, targets, coverage = [], [], []
+    was_training = model.training
+    model.eval()
+    try:
+        for batch in DataLoader(dataset, batch_size=batch_size, shuffle=False):
+            output = model(batch["frame"].to(device))
+            preds.append(model.normalizer.denormalize(output.actions.float()).cpu())
+            targets.append(batch["action"].float())
+            if "mask" in output.aux:
+                coverage.append(hard_mask(output.aux).float().mean(dim=(1, 2, 3)).cpu())
+    finally:
+        model.train(was_training)
     metrics = action_metrics(torch.cat(preds), torch.cat(targets), spec.gripper_indices)
     return {
         "items": len(dataset), "accuracy": float(metrics["accuracy"]),
         "accuracy_joints": float(metrics["accuracy/joints"]), "accuracy_grippers": float(metrics["accuracy/grippers"]),
         "l1": float(metrics["l1"]),
         "l1_per_joint": {name: float(metrics[f"l1/{i}"]) for i, name in enumerate(spec.action_names)},
+        **({"mask_coverage": float(torch.cat(coverage).mean())} if coverage else {}),
     }
+
+
+@torch.no_grad()
+def write_mask_pictures(model: InverseDynamics, splits: dict[str, Dataset], folder: Path, frames: int = 4) -> list[Path]:
+    """`folder/final_<split>.png` for a masked model: `frames` items spread evenly over each split, each a
+    row of input | soft mask | masked input. Nothing for a model without a mask."""
+    device = next(model.parameters()).device
+    written = []
+    was_training = model.training
+    model.eval()
+    try:
+        for name, dataset in splits.items():
+            if len(dataset) == 0:
+                continue
+            picks = torch.linspace(0, len(dataset) - 1, min(frames, len(dataset))).round().long().unique()
+            batch = torch.stack([dataset[int(i)]["frame"] for i in picks]).to(device)
+            aux = model(batch).aux
+            if "mask" not in aux:
+                return []
+            written.append(save_mask_panel(mask_panel(batch, aux), folder / f"final_{name}.png"))
+    finally:
+        model.train(was_training)
+    return written
 
 
 def write_idm_summary(
     model: InverseDynamics, splits: dict[str, Dataset], spec: EmbodimentSpec, path: Path, ident: dict[str, str],
     batch_size: int = 64,
 ) -> dict[str, Any]:
-    """Write `path` (idm/metrics.json): metrics under `splits.<name>`, and the headline split's at the top.
+    """Write `path` (idm/metrics.json): metrics under `splits.<name>`, and the headline split's at the top;
+    for a masked model also each split's mask picture, `masks/final_<split>.png` beside it.
 
     The headline split is `val` (held-out target episodes) when there is one, else `train`; its
     figures are repeated at the top level, so readers of one split need not know the others.
@@ -52,5 +90,9 @@ def write_idm_summary(
                **results[headline], "splits": results}
     write_json(path, summary)
     for name, r in results.items():
-        log.info("IDM on %s: accuracy %.3f, L1 %.4f over %d frames", name, r["accuracy"], r["l1"], r["items"])
+        coverage = f", mask coverage {r['mask_coverage']:.3f}" if "mask_coverage" in r else ""
+        log.info("IDM on %s: accuracy %.3f, L1 %.4f over %d frames%s", name, r["accuracy"], r["l1"], r["items"],
+                 coverage)
+    for picture in write_mask_pictures(model, splits, path.parent / "masks"):
+        log.info("wrote %s", picture)
     return summary

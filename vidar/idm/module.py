@@ -10,10 +10,10 @@ from typing import Any
 import lightning as L
 import torch
 from torch import Tensor
-from torchvision.utils import save_image
 
 from vidar.errors import ConfigError
 from vidar.idm.base import IDMOutput, InverseDynamics
+from vidar.idm.masks import hard_mask, mask_panel, save_mask_panel
 from vidar.idm.metrics import action_metrics
 from vidar.training.checks import require_finite_loss
 from vidar.training.distributed import clip_gradients
@@ -25,9 +25,10 @@ log = logging.getLogger(__name__)
 class IDMModule(L.LightningModule):
     """Trains `model` with AdamW and a linear warm-up then cosine decay (paper defaults).
 
-    When the model's output carries a `mask` in aux (MIDM), each validation writes the first
-    `mask_images` validation frames as rows of input | mask | masked input to
-    `<default_root_dir>/masks/step{N}.png`.
+    When the model's output carries a `mask` in aux (MIDM), each validation logs every split's
+    `idm/<split>_mask_coverage` (the fraction of pixels the hard mask lets through to the regressor)
+    and writes the first `mask_images` frames of each split as rows of input | mask | masked input to
+    `<default_root_dir>/masks/step{N}_<split>.png`.
 
     Batches are dicts with `frame` [B,3,H,W] in [-1,1] and real-unit `action` [B, A]. When the
     model's normaliser is not fitted at the start of fit, it is fitted on all training actions
@@ -56,7 +57,7 @@ class IDMModule(L.LightningModule):
         self.model = model
         self.gripper_indices = tuple(int(i) for i in gripper_indices)
         self.mask_images = int(mask_images)
-        self._mask_rows: Tensor | None = None
+        self._mask_rows: dict[str, Tensor] = {}
         self.save_hyperparameters(ignore=["model"])
 
     def forward(self, frames: Tensor) -> IDMOutput:
@@ -106,13 +107,16 @@ class IDMModule(L.LightningModule):
         loss, _ = self.model.loss(output, actions)
         pred = self.model.normalizer.denormalize(output.actions)
         metrics = action_metrics(pred, actions.to(pred.dtype), self.gripper_indices)
-        size, prefix = frames.shape[0], f"idm/{self._split_name(dataloader_idx)}_"
+        split = self._split_name(dataloader_idx)
+        size, prefix = frames.shape[0], f"idm/{split}_"
         self.log(prefix + "accuracy", metrics.pop("accuracy"), prog_bar=dataloader_idx == 0, batch_size=size,
                  add_dataloader_idx=False)
         values = {"loss": loss, "l1": metrics.pop("l1"), **metrics}
+        if "mask" in output.aux:
+            values["mask_coverage"] = hard_mask(output.aux).mean()
         self.log_dict({prefix + k: v for k, v in values.items()}, batch_size=size, add_dataloader_idx=False)
-        if batch_idx == 0 and dataloader_idx == 0 and "mask" in output.aux and self.mask_images > 0:
-            self._mask_rows = mask_panel(frames[: self.mask_images], output.aux)
+        if batch_idx == 0 and "mask" in output.aux and self.mask_images > 0:
+            self._mask_rows[split] = mask_panel(frames[: self.mask_images], output.aux)
 
     def _split_name(self, dataloader_idx: int) -> str:
         """The datamodule's name for a validation dataloader (`val_names`); `val` without names."""
@@ -121,15 +125,13 @@ class IDMModule(L.LightningModule):
         return names[dataloader_idx]
 
     def on_validation_epoch_end(self) -> None:
-        """Write the mask picture of this validation (rank 0 only)."""
-        rows, self._mask_rows = self._mask_rows, None
-        if rows is None or not self.trainer.is_global_zero:
+        """Write this validation's mask picture of each split (rank 0 only)."""
+        panels, self._mask_rows = self._mask_rows, {}
+        if not panels or not self.trainer.is_global_zero:
             return
         folder = Path(self.trainer.default_root_dir) / "masks"
-        folder.mkdir(parents=True, exist_ok=True)
-        path = folder / f"step{self.global_step}.png"
-        save_image(rows, path, nrow=3, padding=1, pad_value=1.0)
-        log.debug("wrote %s", path)
+        for split, rows in panels.items():
+            log.debug("wrote %s", save_mask_panel(rows, folder / f"step{self.global_step}_{split}.png"))
 
     def predict_step(self, batch: dict[str, Tensor] | Tensor, batch_idx: int) -> Tensor:
         """Real-unit actions [B, A] for a batch dict (its `frame`) or a frame tensor."""
@@ -161,14 +163,3 @@ class IDMModule(L.LightningModule):
         schedule = warmup_cosine(hp.warmup_steps, total)
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
-
-
-def mask_panel(frames: Tensor, aux: dict[str, Tensor]) -> Tensor:
-    """Images [3N,3,H,W] in [0,1]: for each frame, the input, its soft mask, and the hard-masked input."""
-    n = frames.shape[0]
-    frames = frames.detach().float().cpu()
-    mask = aux["mask"][:n].detach().float().cpu()
-    hard = aux["hard_mask"][:n].detach().float().cpu() if "hard_mask" in aux else mask.round()
-    pixels, masked = (frames + 1) / 2, (hard * frames + 1) / 2
-    rows = torch.stack([pixels, mask.expand_as(pixels), masked], dim=1)
-    return rows.flatten(0, 1).clamp(0, 1)

@@ -2,7 +2,8 @@
 
 A multirun of `python -m vidar train -m target=idm ...` writes the summary into its sweep folder when
 it ends (the Hydra callback `IDMSweepSummary`, configured in conf/train.yaml): `idm_summary.csv`,
-`idm_summary.md` and `idm_summary.png` (accuracy and L1 of each split against lambda, log scale).
+`idm_summary.md` and `idm_summary.png` (accuracy and L1 of each split against lambda, log scale, and
+for masked IDMs the mask coverage: the fraction of pixels the hard mask lets through).
 To summarise finished runs again, or runs from several sweeps together:
 
     python -m vidar.idm.sweep RUN_OR_SWEEP_DIR [...] [--out DIR]
@@ -60,6 +61,8 @@ def read_row(path: Path) -> dict[str, Any]:
         row[f"accuracy/{split}"] = figures["accuracy"]
         row[f"l1/{split}"] = figures["l1"]
         row[f"items/{split}"] = figures["items"]
+        if "mask_coverage" in figures:  # masked IDMs: the fraction of pixels the regressor sees
+            row[f"mask/{split}"] = figures["mask_coverage"]
     return row
 
 
@@ -82,22 +85,27 @@ def write_outputs(rows: list[dict[str, Any]], out: Path) -> list[Path]:
     rows = sorted(rows, key=lambda r: (r["idm"], r["mask_weight"] is None, -(r["mask_weight"] or 0.0)))
     splits = split_names(rows)
     csv_path, md_path, png_path = (out / name for name in NAMES)
-    columns = ["run", "idm", "mask_weight", *(f"{k}/{s}" for s in splits for k in ("accuracy", "l1", "items"))]
+    masked = [s for s in splits if any(f"mask/{s}" in r for r in rows)]
+    columns = ["run", "idm", "mask_weight", *(f"{k}/{s}" for s in splits for k in ("accuracy", "l1", "items")),
+               *(f"mask/{s}" for s in masked)]
     with csv_path.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=columns, restval="")
         writer.writeheader()
         writer.writerows(rows)
-    header = ["idm", "lambda", *(f"acc. {s}" for s in splits), *(f"L1 {s}" for s in splits), "run"]
+    header = ["idm", "lambda", *(f"acc. {s}" for s in splits), *(f"L1 {s}" for s in splits),
+              *(f"mask {s}" for s in masked), "run"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in rows:
         cells = [r["idm"], "-" if r["mask_weight"] is None else f"{r['mask_weight']:g}"]
         cells += [f"{100 * r[f'accuracy/{s}']:.1f}%" if f"accuracy/{s}" in r else "" for s in splits]
         cells += [f"{r[f'l1/{s}']:.4f}" if f"l1/{s}" in r else "" for s in splits]
+        cells += [f"{100 * r[f'mask/{s}']:.1f}%" if f"mask/{s}" in r else "-" for s in masked]
         lines.append("| " + " | ".join([*cells, r["run"]]) + " |")
     md_path.write_text("\n".join(lines) + "\n")
     swept = [r for r in rows if r["mask_weight"]]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for ax, key, label in ((axes[0], "accuracy", "accuracy"), (axes[1], "l1", "L1 error")):
+    panels = [("accuracy", "accuracy"), ("l1", "L1 error"), *([("mask", "mask coverage")] if masked else [])]
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.8))
+    for ax, (key, label) in zip(axes, panels):
         for split in splits:
             points = [(r["mask_weight"], r[f"{key}/{split}"]) for r in swept if f"{key}/{split}" in r]
             if points:
