@@ -4,8 +4,9 @@ Each row is one `python -m vidar train experiment=fewshot ...` command (printed 
 ROOT/runs/n<N>_<none|pretrained>; rerunning the script with the same ROOT skips finished runs and
 resumes an interrupted one. The held-out target episodes (seeds 16-19) are the same for every N.
 Pre-training does not see the target (stage pretrain trains on data.mixture only), so it is run once:
-the first pre-trained row trains it, the others start from a copy of its finished video/pretrain folder
-(its weights and stage.json; PRETRAINING_SOURCE names where it came from). The table ROOT/fewshot.md
+a pre-trained row starts from a copy of a finished video/pretrain folder of another pre-trained row
+when there is one (its weights and stage.json; PRETRAINING_SOURCE names where it came from), else it
+pre-trains itself. --rows runs some rows only (e.g. two lanes side by side on two cores). The table ROOT/fewshot.md
 has, per run, the fine-tuning stage's last held-out flow loss (val/loss), the imagined frames' error
 against the expert's real future frames (val/imagined_psnr, val/imagined_l1) and the Vidar policy's
 simulator success rate and reward stages (--episodes episodes, decoded by the IDM of --idm-run).
@@ -46,16 +47,27 @@ def success(run: Path) -> tuple[str, str]:
     return f"{results['success_rate']:.2f} ({results['episodes']} ep.)", stages
 
 
+def finished_pretraining(root: Path) -> Path | None:
+    """A pre-trained row's own finished video/pretrain folder (not a copy), if any."""
+    for folder in sorted(root.glob("runs/*_pretrained/video/pretrain")):
+        if (folder / "weights.safetensors").is_file() and not (folder / "PRETRAINING_SOURCE").exists():
+            return folder
+    return None
+
+
 def share_pretraining(source: Path | None, run: Path) -> None:
-    """Start `run` from `source`'s finished pre-training stage (the same mixture, seed and steps)."""
-    done = run / "video" / "pretrain" / "weights.safetensors"
-    if source is None or done.exists() or not (source / "weights.safetensors").is_file():
-        return
+    """Start `run` from `source`'s finished pre-training stage (the same mixture, seed and steps), unless
+    `run` already has a pre-training stage of its own (finished, copied or in progress)."""
     target = run / "video" / "pretrain"
-    target.mkdir(parents=True, exist_ok=True)
-    for name in ("stage.json", "weights.safetensors"):  # the weights last: a half copy is never "finished"
-        shutil.copy2(source / name, target / name)
-    (target / "PRETRAINING_SOURCE").write_text(f"{source}\n")
+    if source is None or target.exists():
+        return
+    partial = target.with_name("pretrain.partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir(parents=True)
+    for name in ("stage.json", "weights.safetensors"):
+        shutil.copy2(source / name, partial / name)
+    (partial / "PRETRAINING_SOURCE").write_text(f"{source}\n")
+    partial.rename(target)  # complete or absent: a half copy is never taken for a finished stage
 
 
 def main() -> None:
@@ -64,26 +76,26 @@ def main() -> None:
     parser.add_argument("--idm-run", type=Path, required=True, help="a trained IDM run: the policy's decoder")
     parser.add_argument("--n", default="4,8,16", help="target demonstrations per run")
     parser.add_argument("--episodes", type=int, default=10, help="simulator episodes of the policy per run")
+    parser.add_argument("--rows", help="comma-separated row names to run (n4_none, n4_pretrained, ...); default all")
     args = parser.parse_args()
     root = args.root.resolve()
     rows = ["| N | pre-training | val/loss | val/imagined_psnr (dB) | val/imagined_l1 | success rate | "
             "reward stages 1-4 |", "|---|---|---|---|---|---|---|"]
-    pretrained_once: Path | None = None
     for n in (int(x) for x in args.n.split(",")):
         episodes = ",".join(str(i) for i in [*range(n), *HELD_OUT])
         for pretrained in (False, True):
-            run = root / "runs" / f"n{n}_{'pretrained' if pretrained else 'none'}"
+            name = f"n{n}_{'pretrained' if pretrained else 'none'}"
+            run = root / "runs" / name
             command = [sys.executable, "-m", "vidar", "train", "experiment=fewshot", f"data.episodes=[{episodes}]",
                        f"data.cache={root}/data", f"callbacks.aloha_eval.idm_run={args.idm_run.resolve()}",
                        f"callbacks.aloha_eval.episodes={args.episodes}", f"hydra.run.dir={run}",
                        *(["stage.pretrain.max_steps=2000"] if pretrained else ["stage=[finetune]"])]
-            if pretrained:
-                share_pretraining(pretrained_once, run)
-            if not (run / "train_summary.json").is_file():
+            chosen = args.rows is None or name in args.rows.split(",")
+            if chosen and not (run / "train_summary.json").is_file():
+                if pretrained:
+                    share_pretraining(finished_pretraining(root), run)
                 print("$ " + " ".join(shlex.quote(c) for c in command), flush=True)
                 subprocess.run(command, check=True)
-            if pretrained and pretrained_once is None:
-                pretrained_once = run / "video" / "pretrain"
             rate, stages = success(run)
             rows.append(f"| {n} | {'yes' if pretrained else 'no'} | {last_logged(run, 'val/loss')} | "
                         f"{last_logged(run, 'val/imagined_psnr')} | {last_logged(run, 'val/imagined_l1')} | "
