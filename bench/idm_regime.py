@@ -13,6 +13,12 @@ then scores every split (idm/metrics.json). After each run the summary ROOT/idm_
 rewritten from every finished run (`python -m vidar.idm.sweep`), and ROOT/progress.md lists each run's
 state: steps done, the last validation's accuracies, wall time so far.
 
+Replay success (the IDM on the expert's own frames in the simulator, issue 13's last row): --replay
+names finished runs, each is evaluated as a `replay` policy on --replay-episodes held-out seeds of every
+split (ROOT/replay/<run>_<split>, one printed `python -m vidar eval` each), table in ROOT/replay.md:
+
+  python bench/idm_regime.py --root /work/exp/idm_regime --only none --replay resnet_72x64,midm_72x64
+
 Run: python bench/idm_regime.py --root /work/exp/idm_regime [--only resnet_72x64,midm_72x64] [--steps N]
 """
 
@@ -26,6 +32,9 @@ import sys
 import time
 from pathlib import Path
 
+from idm_table4 import replay
+
+SPLITS = ("clean", "unseen_background", "randomized")
 RUNS: dict[str, list[str]] = {
     "resnet_72x64": ["experiment=idm_table4", "idm=resnet"],
     "midm_72x64": ["experiment=idm_table4", "idm=midm", "idm.mask_weight=3e-3"],
@@ -71,12 +80,15 @@ def main() -> None:
     parser.add_argument("--root", type=Path, default=Path("/work/exp/idm_regime"))
     parser.add_argument("--only", help="comma-separated run names (default: all, in order)")
     parser.add_argument("--steps", type=int, help="override the 30,000-step ceiling")
+    parser.add_argument("--replay", help="comma-separated finished runs to evaluate as replay policies")
+    parser.add_argument("--replay-episodes", type=int, default=20, help="simulator episodes per run and split")
     args = parser.parse_args()
     root = args.root.resolve()
-    names = args.only.split(",") if args.only else list(RUNS)
-    unknown = sorted(set(names) - set(RUNS))
+    names = [] if args.only == "none" else args.only.split(",") if args.only else list(RUNS)
+    replays = args.replay.split(",") if args.replay else []
+    unknown = sorted(set(names + replays) - set(RUNS))
     if unknown:
-        sys.exit(f"unknown runs {unknown}; choose from {', '.join(RUNS)}")
+        sys.exit(f"unknown runs {unknown}; choose from {', '.join(RUNS)} (or --only none)")
     seconds: dict[str, float] = {}
     for name in names:
         run = root / "runs" / name
@@ -96,6 +108,23 @@ def main() -> None:
         subprocess.run([sys.executable, "-m", "vidar.idm.sweep", *finished, "--out", str(root)], check=True)
     (root / "progress.md").write_text(progress(root, seconds))
     print((root / "progress.md").read_text())
+    if replays:
+        print(replay_table(root, replays, args.replay_episodes))
+
+
+def replay_table(root: Path, names: list[str], episodes: int) -> str:
+    """Replay success of each finished run on every split; written to ROOT/replay.md."""
+    lines = ["| run | split | episodes | success rate | reward stages 1-4 |", "|---|---|---|---|---|"]
+    for name in names:
+        run = root / "runs" / name
+        if not (run / "idm" / "metrics.json").is_file():
+            sys.exit(f"{name} has not finished training (no {run}/idm/metrics.json); train it first")
+        for split in SPLITS:
+            r = replay(run, split, episodes, root / "replay" / f"{name}_{split}")
+            stages = ", ".join(f"{v:.2f}" for _, v in sorted(r["stage_rates"].items()))
+            lines.append(f"| {name} | {split} | {r['episodes']} | {r['success_rate']:.2f} | {stages} |")
+            (root / "replay.md").write_text("\n".join(lines) + "\n")
+    return (root / "replay.md").read_text()
 
 
 if __name__ == "__main__":
