@@ -118,19 +118,15 @@ def test_launcher_choice_is_checked_on_the_command_line(run_cli):
 def test_two_job_multirun_through_the_local_submitit_launcher(run_cli, tmp_path):
     from conftest import TINY
 
-    args = ["train", "-m", *TINY, "hydra/launcher=submitit_local", "target=video", "stage=[finetune]",
-            "video.timestep_shift=1.0,3.0", f"hydra.sweep.dir={tmp_path}"]
-    result = run_cli(*args, timeout=240)
-    if result.returncode != 0 and "_log.out'" in result.stderr and "FileNotFoundError" in result.stderr:
-        # submitit's local controller can open its job folder's log before the submitting process has made
-        # that folder (LocalExecutor starts the controller, then moves the job's pickle into the folder);
-        # on a loaded machine it loses that race. Only this known race is retried, once.
-        result = run_cli(*args, timeout=240)
+    result = run_cli("train", "-m", *TINY, "hydra/launcher=local", "target=video", "stage=[finetune]",
+                     "video.timestep_shift=1.0,3.0", f"hydra.sweep.dir={tmp_path}", timeout=240)
     assert result.returncode == 0, result.stderr[-3000:]
     for job, shift in (("0", "1.0"), ("1", "3.0")):
         assert json.loads((tmp_path / job / "video/finetune/stage.json").read_text())["global_step"] == 2
         assert f"timestep_shift: {shift}" in (tmp_path / job / "config.yaml").read_text()
-    assert list((tmp_path / ".submitit").iterdir())  # the jobs went through submitit
+    # the jobs went through submitit, their logs in the one folder made before they started (no race)
+    logs = sorted(p.name for p in (tmp_path / ".submitit").glob("*_0_log.out"))
+    assert len(logs) == 2, sorted((tmp_path / ".submitit").iterdir())
 
 
 class CPUFSDPStrategy(FSDPStrategy):
