@@ -109,8 +109,10 @@ def score(model, datasets: dict[float, FrameDataset], gripper_indices, batch_siz
             if "mask" in output.aux:
                 masks.append(hard_mask(output.aux).float())
         metrics = action_metrics(torch.cat(preds), torch.cat(targets), gripper_indices)
+        change = (unseen_frames - clean_frames).abs() * background  # per channel, 0..2 in model range
         row = {"alpha": alpha, "accuracy": float(metrics["accuracy"]), "l1": float(metrics["l1"]),
-               "background_share": float(background.mean())}
+               "background_share": float(background.mean()),
+               "background_change": float(alpha * 127.5 * change.sum() / (3 * background.sum()).clamp(min=1))}
         if masks:
             mask = torch.cat(masks)
             row["mask_background"] = float((mask * background).sum() / background.sum().clamp(min=1))
@@ -134,8 +136,8 @@ def main() -> None:
     alphas = sorted({0.0, 1.0, *(float(a) for a in args.alphas.split(","))})
     root = args.root.resolve()
     collect(root, args.task, args.seed, args.episodes, alphas, args.height, args.width)
-    table = ["| IDM | run | alpha | accuracy | L1 | mask on background pixels | mask on other pixels |",
-             "|---|---|---|---|---|---|---|"]
+    table = ["| IDM | run | alpha | mean change of background pixels (0-255) | accuracy | L1 | "
+             "mask on background pixels | mask on other pixels |", "|---|---|---|---|---|---|---|---|"]
     curves: dict[str, list[dict]] = {}
     for spec in args.runs:
         name, run = spec.split("=", 1)
@@ -146,7 +148,8 @@ def main() -> None:
         rows = curves[name] = score(model, datasets, get_embodiment(cfg.data.embodiment).gripper_indices)
         for r in rows:
             masked = [f"{100 * r[k]:.1f}%" if k in r else "-" for k in ("mask_background", "mask_other")]
-            table.append(f"| {name} | {run} | {r['alpha']:g} | {100 * r['accuracy']:.1f}% | {r['l1']:.4f} | "
+            table.append(f"| {name} | {run} | {r['alpha']:g} | {r['background_change']:.1f} | "
+                         f"{100 * r['accuracy']:.1f}% | {r['l1']:.4f} | "
                          f"{' | '.join(masked)} |")
         if "mask_background" in rows[0]:  # one mid-episode frame at every alpha, with the mask it gets
             item = len(datasets[0.0]) // 2 + 20
