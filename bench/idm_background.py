@@ -176,10 +176,11 @@ def plot(curves: dict[str, list[dict]], path: Path) -> None:
         axes[0].plot(alphas, [r["accuracy"] for r in rows], "o-", label=name)
         axes[1].plot(alphas, [r["l1"] for r in rows], "o-", label=name)
     for ax, label in zip(axes, ("accuracy", "L1 error")):
-        ax.set_xlabel("alpha: clean background (0) -> unseen background (1), robot pixels unchanged")
+        ax.set_xlabel("alpha (0: clean background, 1: unseen background)")
         ax.set_ylabel(label)
         ax.grid(True, alpha=0.3)
     axes[0].legend()
+    fig.suptitle("the same robot states, background pixels blended: clean + alpha * (unseen - clean)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
