@@ -70,6 +70,33 @@ def share_pretraining(source: Path | None, run: Path) -> None:
     partial.rename(target)  # complete or absent: a half copy is never taken for a finished stage
 
 
+def hold_first_frame(run: Path) -> str:
+    """The reference a video model must beat: the conditioning frame held still, scored like the imagined
+    frames (the first val_samples held-out clips of the first validation batch, and all held-out clips)."""
+    import torch
+    from omegaconf import OmegaConf
+
+    from vidar.commands.train import video_datamodule
+    from vidar.data.sources import target_source
+    from vidar.video.metrics import imagined_frame_error
+
+    cfg = OmegaConf.load(run / "config.yaml")
+    datamodule = video_datamodule([target_source(cfg.data)], cfg)
+    datamodule.setup("fit")
+    batches = [b["video"] for b in datamodule.val_dataloader()]
+    clips = torch.cat(batches)
+
+    def held(real: torch.Tensor) -> tuple[float, float]:
+        error = imagined_frame_error(real, real[:, :1].expand_as(real))
+        return sum(error["psnr"]) / len(error["psnr"]), sum(error["l1"]) / len(error["l1"])
+
+    first = held(batches[0][: cfg.video.val_samples])
+    every = held(clips)
+    return (f"Holding the conditioning frame still: PSNR {first[0]:.2f} dB, L1 {first[1]:.4f} on the "
+            f"{min(cfg.video.val_samples, len(batches[0]))} clips the rows are scored on; {every[0]:.2f} dB, "
+            f"{every[1]:.4f} on all {len(clips)} held-out clips.")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--root", type=Path, default=Path("/work/exp/fewshot"))
@@ -101,6 +128,9 @@ def main() -> None:
                         f"{last_logged(run, 'val/imagined_psnr')} | {last_logged(run, 'val/imagined_l1')} | "
                         f"{rate} | {stages} |")
             (root / "fewshot.md").write_text("\n".join(rows) + "\n")
+    scored = next((r for r in sorted(root.glob("runs/*")) if (r / "config.yaml").is_file()), None)
+    if scored is not None:
+        (root / "fewshot.md").write_text("\n".join(rows) + "\n\n" + hold_first_frame(scored) + "\n")
     print((root / "fewshot.md").read_text())
 
 
