@@ -6,7 +6,9 @@ resumes an interrupted one. The held-out target episodes (seeds 16-19) are the s
 Pre-training does not see the target (stage pretrain trains on data.mixture only), so it is run once:
 a pre-trained row starts from a copy of a finished video/pretrain folder of another pre-trained row
 when there is one (its weights and stage.json; PRETRAINING_SOURCE names where it came from), else it
-pre-trains itself. --rows runs some rows only (e.g. two lanes side by side on two cores). The table ROOT/fewshot.md
+pre-trains itself. --rows runs some rows only (e.g. two lanes side by side on two cores). For each N of
+--control (default 4) one more row fine-tunes without pre-training for the pre-trained row's total
+steps (3,000), continuing from the 1,000-step row's last checkpoint: more steps, or the other data? The table ROOT/fewshot.md
 has, per run, the fine-tuning stage's last held-out flow loss (val/loss), the imagined frames' error
 against the expert's real future frames (val/imagined_psnr, val/imagined_l1) and the Vidar policy's
 simulator success rate and reward stages (--episodes episodes, decoded by the IDM of --idm-run).
@@ -97,6 +99,30 @@ def hold_first_frame(run: Path) -> str:
             f"{every[1]:.4f} on all {len(clips)} held-out clips.")
 
 
+PRETRAIN_STEPS, FINETUNE_STEPS = 2000, 1000
+KINDS = {  # row kind: (overrides, the table's pre-training cell)
+    "none": (["stage=[finetune]"], "no"),
+    "pretrained": ([f"stage.pretrain.max_steps={PRETRAIN_STEPS}"], "yes"),
+    "longer": (["stage=[finetune]", f"stage.finetune.max_steps={PRETRAIN_STEPS + FINETUNE_STEPS}"],
+               f"no, {PRETRAIN_STEPS + FINETUNE_STEPS:,} fine-tuning steps (the pre-trained row's total)"),
+}
+
+
+def row_name(n: int, kind: str) -> str:
+    return f"n{n}_none_{PRETRAIN_STEPS + FINETUNE_STEPS}steps" if kind == "longer" else f"n{n}_{kind}"
+
+
+def continue_from(source: Path, run: Path) -> None:
+    """Start a longer run without pre-training from the checkpoint its shorter twin ended at (the same
+    command's first steps), unless it has a fine-tuning stage of its own."""
+    checkpoint = source / "video" / "finetune" / "checkpoints" / "last.ckpt"
+    target = run / "video" / "finetune" / "checkpoints" / "last.ckpt"
+    if checkpoint.is_file() and not target.parent.parent.exists():
+        target.parent.mkdir(parents=True)
+        shutil.copy2(checkpoint, target.with_suffix(".partial"))
+        target.with_suffix(".partial").rename(target)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--root", type=Path, default=Path("/work/exp/fewshot"))
@@ -104,27 +130,32 @@ def main() -> None:
     parser.add_argument("--n", default="4,8,16", help="target demonstrations per run")
     parser.add_argument("--episodes", type=int, default=10, help="simulator episodes of the policy per run")
     parser.add_argument("--rows", help="comma-separated row names to run (n4_none, n4_pretrained, ...); default all")
+    parser.add_argument("--control", default="4", help="N values that also get a row without pre-training "
+                        "fine-tuned for the pre-trained row's total steps (more steps, or the other data?)")
     args = parser.parse_args()
     root = args.root.resolve()
+    control = {int(x) for x in args.control.split(",") if x}
     rows = ["| N | pre-training | val/loss | val/imagined_psnr (dB) | val/imagined_l1 | success rate | "
             "reward stages 1-4 |", "|---|---|---|---|---|---|---|"]
     for n in (int(x) for x in args.n.split(",")):
         episodes = ",".join(str(i) for i in [*range(n), *HELD_OUT])
-        for pretrained in (False, True):
-            name = f"n{n}_{'pretrained' if pretrained else 'none'}"
+        for kind in ("none", "pretrained", *(["longer"] if n in control else [])):
+            name = row_name(n, kind)
             run = root / "runs" / name
+            overrides, label = KINDS[kind]
             command = [sys.executable, "-m", "vidar", "train", "experiment=fewshot", f"data.episodes=[{episodes}]",
                        f"data.cache={root}/data", f"callbacks.aloha_eval.idm_run={args.idm_run.resolve()}",
-                       f"callbacks.aloha_eval.episodes={args.episodes}", f"hydra.run.dir={run}",
-                       *(["stage.pretrain.max_steps=2000"] if pretrained else ["stage=[finetune]"])]
+                       f"callbacks.aloha_eval.episodes={args.episodes}", f"hydra.run.dir={run}", *overrides]
             chosen = args.rows is None or name in args.rows.split(",")
             if chosen and not (run / "train_summary.json").is_file():
-                if pretrained:
+                if kind == "pretrained":
                     share_pretraining(finished_pretraining(root), run)
+                if kind == "longer":
+                    continue_from(root / "runs" / row_name(n, "none"), run)
                 print("$ " + " ".join(shlex.quote(c) for c in command), flush=True)
                 subprocess.run(command, check=True)
             rate, stages = success(run)
-            rows.append(f"| {n} | {'yes' if pretrained else 'no'} | {last_logged(run, 'val/loss')} | "
+            rows.append(f"| {n} | {label} | {last_logged(run, 'val/loss')} | "
                         f"{last_logged(run, 'val/imagined_psnr')} | {last_logged(run, 'val/imagined_l1')} | "
                         f"{rate} | {stages} |")
             (root / "fewshot.md").write_text("\n".join(rows) + "\n")
