@@ -8,10 +8,12 @@ a pre-trained row starts from a copy of a finished video/pretrain folder of anot
 when there is one (its weights and stage.json; PRETRAINING_SOURCE names where it came from), else it
 pre-trains itself. --rows runs some rows only (e.g. two lanes side by side on two cores). For each N of
 --control (default 4) one more row fine-tunes without pre-training for the pre-trained row's total
-steps (3,000), continuing from the 1,000-step row's last checkpoint: more steps, or the other data? The table ROOT/fewshot.md
-has, per run, the fine-tuning stage's last held-out flow loss (val/loss), the imagined frames' error
-against the expert's real future frames (val/imagined_psnr, val/imagined_l1) and the Vidar policy's
-simulator success rate and reward stages (--episodes episodes, decoded by the IDM of --idm-run).
+steps (3,000), continuing from the 1,000-step row's last checkpoint: more steps, or the other data?
+
+The table ROOT/fewshot.md has, per run, the fine-tuning stage's last held-out flow loss (val/loss), the
+imagined frames' error against the expert's real future frames (val/imagined_psnr, val/imagined_l1) and
+the Vidar policy's simulator success rate and reward stages (--episodes episodes, decoded by the IDM of
+--idm-run), and under it the reference of holding the conditioning frame still.
 
 Run: python bench/fewshot.py --root /work/exp/fewshot --idm-run /work/exp/idm_regime/runs/midm_72x64
 """
