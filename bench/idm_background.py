@@ -103,11 +103,11 @@ def score(model, datasets: dict[float, FrameDataset], gripper_indices, batch_siz
     for alpha, dataset in datasets.items():
         preds, targets, masks = [], [], []
         for batch in DataLoader(dataset, batch_size=batch_size):
-            output = model(batch["frame"])
-            preds.append(model.normalizer.denormalize(output.actions.float()))
+            output = model.infer(batch["frame"])
+            preds.append(output.actions)
             targets.append(batch["action"].float())
             if "mask" in output.aux:
-                masks.append(hard_mask(output.aux).float())
+                masks.append(hard_mask(output.aux))
         metrics = action_metrics(torch.cat(preds), torch.cat(targets), gripper_indices)
         change = (unseen_frames - clean_frames).abs() * background  # per channel, 0..2 in model range
         row = {"alpha": alpha, "accuracy": float(metrics["accuracy"]), "l1": float(metrics["l1"]),
@@ -132,7 +132,6 @@ def main() -> None:
     parser.add_argument("--height", type=int, default=120, help="per-camera render size (the training episodes')")
     parser.add_argument("--width", type=int, default=160)
     args = parser.parse_args()
-    torch.set_grad_enabled(False)
     alphas = sorted({0.0, 1.0, *(float(a) for a in args.alphas.split(","))})
     root = args.root.resolve()
     collect(root, args.task, args.seed, args.episodes, alphas, args.height, args.width)
@@ -142,7 +141,6 @@ def main() -> None:
     for spec in args.runs:
         name, run = spec.split("=", 1)
         model, cfg = load_idm(run, device="cpu")
-        model.eval()
         datasets = {a: FrameDataset(list_episodes(root / f"alpha_{a:g}"), cfg.data.height, cfg.data.width)
                     for a in alphas}
         rows = curves[name] = score(model, datasets, get_embodiment(cfg.data.embodiment).gripper_indices)
@@ -154,7 +152,7 @@ def main() -> None:
         if "mask_background" in rows[0]:  # one mid-episode frame at every alpha, with the mask it gets
             item = len(datasets[0.0]) // 2 + 20
             frames = torch.stack([datasets[a][item]["frame"] for a in alphas])
-            panel = F.interpolate(mask_panel(frames, model(frames).aux), scale_factor=3, mode="nearest")
+            panel = F.interpolate(mask_panel(frames, model.infer(frames).aux), scale_factor=3, mode="nearest")
             save_mask_panel(panel, root / f"masks_{name}.png")
     share = next(iter(curves.values()))[0]["background_share"]
     (root / "background.md").write_text("\n".join(table) + f"\n\nbackground pixels (the renders differ by more "

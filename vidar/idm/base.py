@@ -7,7 +7,7 @@ Plugins register a subclass of `InverseDynamics` under the entry-point group `vi
 
 and `idm=my_idm` selects it. The class is constructed with the keyword arguments of its Hydra
 node `idm.params` and must take `action_dim`. vidar then only relies on what this module defines:
-`forward` (normalised actions plus auxiliary outputs), `loss`, `predict` and `normalizer`, whose
+`forward` (normalised actions plus auxiliary outputs), `loss`, `predict` / `infer` and `normalizer`, whose
 statistics are buffers and therefore travel in the checkpoint.
 """
 
@@ -69,6 +69,11 @@ class InverseDynamics(nn.Module, ABC):
         `precision="bf16"` runs it under bfloat16 autocast (about 2-3x faster again on CPUs with AMX,
         see bench/bench_idm.py), the de-normalisation staying in float32.
         """
+        return self.infer(frames, precision).actions
+
+    @torch.no_grad()
+    def infer(self, frames: Tensor, precision: str = "32") -> IDMOutput:
+        """`predict`'s real-unit actions together with the model's auxiliary outputs (float32; e.g. MIDM's mask)."""
         if precision not in PRECISIONS:
             raise ConfigError(f"IDM inference precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
         was_training = self.training
@@ -79,8 +84,9 @@ class InverseDynamics(nn.Module, ABC):
         try:
             frames = frames.contiguous(memory_format=torch.channels_last)
             with torch.autocast(frames.device.type, dtype=torch.bfloat16, enabled=bf16):
-                actions = self(frames).actions
-            return self.normalizer.denormalize(actions.float())
+                output = self(frames)
+            return IDMOutput(actions=self.normalizer.denormalize(output.actions.float()),
+                             aux={k: v.float() for k, v in output.aux.items()})
         finally:
             for hook in hooks:
                 hook.remove()

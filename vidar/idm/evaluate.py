@@ -28,17 +28,12 @@ def split_metrics(model: InverseDynamics, dataset: Dataset, spec: EmbodimentSpec
     """
     device = next(model.parameters()).device
     preds, targets, coverage = [], [], []
-    was_training = model.training
-    model.eval()
-    try:
-        for batch in DataLoader(dataset, batch_size=batch_size, shuffle=False):
-            output = model(batch["frame"].to(device))
-            preds.append(model.normalizer.denormalize(output.actions.float()).cpu())
-            targets.append(batch["action"].float())
-            if "mask" in output.aux:
-                coverage.append(hard_mask(output.aux).float().mean(dim=(1, 2, 3)).cpu())
-    finally:
-        model.train(was_training)
+    for batch in DataLoader(dataset, batch_size=batch_size, shuffle=False):
+        output = model.infer(batch["frame"].to(device))
+        preds.append(output.actions.cpu())
+        targets.append(batch["action"].float())
+        if "mask" in output.aux:
+            coverage.append(hard_mask(output.aux).mean(dim=(1, 2, 3)).cpu())
     metrics = action_metrics(torch.cat(preds), torch.cat(targets), spec.gripper_indices)
     return {
         "items": len(dataset), "accuracy": float(metrics["accuracy"]),
@@ -55,20 +50,15 @@ def write_mask_pictures(model: InverseDynamics, splits: dict[str, Dataset], fold
     row of input | soft mask | masked input. Nothing for a model without a mask."""
     device = next(model.parameters()).device
     written = []
-    was_training = model.training
-    model.eval()
-    try:
-        for name, dataset in splits.items():
-            if len(dataset) == 0:
-                continue
-            picks = torch.linspace(0, len(dataset) - 1, min(frames, len(dataset))).round().long().unique()
-            batch = torch.stack([dataset[int(i)]["frame"] for i in picks]).to(device)
-            aux = model(batch).aux
-            if "mask" not in aux:
-                return []
-            written.append(save_mask_panel(mask_panel(batch, aux), folder / f"final_{name}.png"))
-    finally:
-        model.train(was_training)
+    for name, dataset in splits.items():
+        if len(dataset) == 0:
+            continue
+        picks = torch.linspace(0, len(dataset) - 1, min(frames, len(dataset))).round().long().unique()
+        batch = torch.stack([dataset[int(i)]["frame"] for i in picks]).to(device)
+        aux = model.infer(batch).aux
+        if "mask" not in aux:
+            return []
+        written.append(save_mask_panel(mask_panel(batch, aux), folder / f"final_{name}.png"))
     return written
 
 
