@@ -19,6 +19,10 @@ split (ROOT/replay/<run>_<split>, one printed `python -m vidar eval` each), tabl
 
   python bench/idm_regime.py --root /work/exp/idm_regime --only none --replay resnet_72x64,midm_72x64
 
+Every validation of one run so far (accuracy, L1 and mask coverage per split, as in docs/results.md):
+
+  python bench/idm_regime.py --root /work/exp/idm_regime --history resnet_72x64
+
 Run: python bench/idm_regime.py --root /work/exp/idm_regime [--only resnet_72x64,midm_72x64] [--steps N]
 """
 
@@ -47,13 +51,41 @@ RUNS: dict[str, list[str]] = {
 }
 
 
-def last_validation(run: Path) -> dict[str, str]:
-    """The last logged row holding a validation accuracy in the run's metrics.csv (empty if none yet)."""
-    rows: list[dict[str, str]] = []
-    for path in sorted((run / "idm").glob("version_*/metrics.csv")):
+def validations(run: Path) -> list[dict[str, str]]:
+    """Every logged validation of the run (rows holding idm/train_accuracy), by step; a step logged again
+    after a resume keeps its latest row."""
+    rows: dict[int, dict[str, str]] = {}
+    for path in sorted((run / "idm").glob("version_*/metrics.csv"), key=lambda p: int(p.parent.name.split("_")[1])):
         with path.open() as handle:
-            rows += [r for r in csv.DictReader(handle) if r.get("idm/train_accuracy")]
+            rows.update({int(r["step"]): r for r in csv.DictReader(handle) if r.get("idm/train_accuracy")})
+    return [rows[step] for step in sorted(rows)]
+
+
+def last_validation(run: Path) -> dict[str, str]:
+    """The last validation of the run (empty if none yet)."""
+    rows = validations(run)
     return rows[-1] if rows else {}
+
+
+def history(run: Path) -> str:
+    """A markdown table of every validation of one run: accuracy and L1 per split, mask coverage if masked."""
+    rows = validations(run)
+    if not rows:
+        return f"{run}: no validation logged yet\n"
+    splits = ("train", "val", *SPLITS)
+    masked = any(rows[0].get(f"idm/{s}_mask_coverage") for s in splits)
+    head = [f"{s} acc." for s in splits] + [f"{s} L1" for s in splits]
+    head += [f"{s} mask" for s in splits] if masked else []
+    lines = ["| step | " + " | ".join(head) + " |", "|---" * (len(head) + 1) + "|"]
+    for r in rows:
+
+        def cell(key: str, percent: bool) -> str:
+            return "-" if not r.get(key) else f"{100 * float(r[key]):.1f}%" if percent else f"{float(r[key]):.4f}"
+
+        cells = [cell(f"idm/{s}_accuracy", True) for s in splits] + [cell(f"idm/{s}_l1", False) for s in splits]
+        cells += [cell(f"idm/{s}_mask_coverage", True) for s in splits] if masked else []
+        lines.append(f"| {int(r['step']) + 1} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def progress(root: Path, seconds: dict[str, float]) -> str:
@@ -82,8 +114,14 @@ def main() -> None:
     parser.add_argument("--steps", type=int, help="override the 30,000-step ceiling")
     parser.add_argument("--replay", help="comma-separated finished runs to evaluate as replay policies")
     parser.add_argument("--replay-episodes", type=int, default=20, help="simulator episodes per run and split")
+    parser.add_argument("--history", help="print every validation of this run (finished or not) and exit")
     args = parser.parse_args()
     root = args.root.resolve()
+    if args.history:
+        if args.history not in RUNS:
+            sys.exit(f"unknown run {args.history!r}; choose from {', '.join(RUNS)}")
+        print(history(root / "runs" / args.history), end="")
+        return
     names = [] if args.only == "none" else args.only.split(",") if args.only else list(RUNS)
     replays = args.replay.split(",") if args.replay else []
     unknown = sorted(set(names + replays) - set(RUNS))
