@@ -67,6 +67,11 @@ def last_validation(run: Path) -> dict[str, str]:
     return rows[-1] if rows else {}
 
 
+def steps_done(row: dict[str, str]) -> str:
+    """Training steps done at a logged validation (Lightning logs it at the last step's 0-based index)."""
+    return str(int(row["step"]) + 1) if row.get("step") else "-"
+
+
 def history(run: Path) -> str:
     """A markdown table of every validation of one run: accuracy and L1 per split, mask coverage if masked."""
     rows = validations(run)
@@ -84,7 +89,7 @@ def history(run: Path) -> str:
 
         cells = [cell(f"idm/{s}_accuracy", True) for s in splits] + [cell(f"idm/{s}_l1", False) for s in splits]
         cells += [cell(f"idm/{s}_mask_coverage", True) for s in splits] if masked else []
-        lines.append(f"| {int(r['step']) + 1} | " + " | ".join(cells) + " |")
+        lines.append(f"| {steps_done(r)} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -100,7 +105,7 @@ def progress(root: Path, seconds: dict[str, float]) -> str:
         def pct(key: str) -> str:
             return f"{100 * float(row[key]):.1f}%" if row.get(key) else "-"
 
-        lines.append(f"| {name} | {state} | {row.get('step', '-')} | {pct('idm/train_accuracy')} | "
+        lines.append(f"| {name} | {state} | {steps_done(row)} | {pct('idm/train_accuracy')} | "
                      f"{pct('idm/val_accuracy')} | {pct('idm/clean_accuracy')} | "
                      f"{pct('idm/unseen_background_accuracy')} | {pct('idm/randomized_accuracy')} | "
                      f"{seconds.get(name, 0) / 60:.0f} |")
