@@ -72,6 +72,13 @@ def steps_done(row: dict[str, str]) -> str:
     return str(int(row["step"]) + 1) if row.get("step") else "-"
 
 
+def cell(row: dict[str, str], key: str, percent: bool = True) -> str:
+    """One logged figure for a table: a percentage (or a 4-decimal number), "-" if not logged."""
+    if not row.get(key):
+        return "-"
+    return f"{100 * float(row[key]):.1f}%" if percent else f"{float(row[key]):.4f}"
+
+
 def history(run: Path) -> str:
     """A markdown table of every validation of one run: accuracy and L1 per split, mask coverage if masked."""
     rows = validations(run)
@@ -83,12 +90,8 @@ def history(run: Path) -> str:
     head += [f"{s} mask" for s in splits] if masked else []
     lines = ["| step | " + " | ".join(head) + " |", "|---" * (len(head) + 1) + "|"]
     for r in rows:
-
-        def cell(key: str, percent: bool) -> str:
-            return "-" if not r.get(key) else f"{100 * float(r[key]):.1f}%" if percent else f"{float(r[key]):.4f}"
-
-        cells = [cell(f"idm/{s}_accuracy", True) for s in splits] + [cell(f"idm/{s}_l1", False) for s in splits]
-        cells += [cell(f"idm/{s}_mask_coverage", True) for s in splits] if masked else []
+        cells = [cell(r, f"idm/{s}_accuracy") for s in splits] + [cell(r, f"idm/{s}_l1", percent=False) for s in splits]
+        cells += [cell(r, f"idm/{s}_mask_coverage") for s in splits] if masked else []
         lines.append(f"| {steps_done(r)} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -101,13 +104,8 @@ def progress(root: Path, seconds: dict[str, float]) -> str:
         run = root / "runs" / name
         state = "done" if (run / "idm" / "metrics.json").is_file() else ("started" if run.exists() else "not started")
         row = last_validation(run)
-
-        def pct(key: str) -> str:
-            return f"{100 * float(row[key]):.1f}%" if row.get(key) else "-"
-
-        lines.append(f"| {name} | {state} | {steps_done(row)} | {pct('idm/train_accuracy')} | "
-                     f"{pct('idm/val_accuracy')} | {pct('idm/clean_accuracy')} | "
-                     f"{pct('idm/unseen_background_accuracy')} | {pct('idm/randomized_accuracy')} | "
+        accuracies = " | ".join(cell(row, f"idm/{s}_accuracy") for s in ("train", "val", *SPLITS))
+        lines.append(f"| {name} | {state} | {steps_done(row)} | {accuracies} | "
                      f"{seconds.get(name, 0) / 60:.0f} |")
     return "\n".join(lines) + "\n"
 
