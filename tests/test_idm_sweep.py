@@ -41,3 +41,18 @@ def test_unreadable_metrics_and_empty_folders_are_data_errors(tmp_path: Path) ->
         read_row(bad)
     with pytest.raises(DataError, match="holds no"):
         main([str(tmp_path / "run" / "idm")])
+
+
+def test_resnet_rows_alone_summarise_without_a_lambda_plot_warning(tmp_path: Path) -> None:
+    import warnings
+
+    from vidar.idm.sweep import write_outputs
+
+    rows = [{"run": str(tmp_path / name), "idm": "resnet", "mask_weight": None, "accuracy/clean": acc,
+             "l1/clean": 0.01, "items/clean": 640} for name, acc in (("a", 0.939), ("b", 0.955))]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # matplotlib's "No artists with labels found" would raise here
+        paths = write_outputs(rows, tmp_path / "out")
+    assert all(p.stat().st_size > 0 for p in paths)
+    table = (tmp_path / "out" / "idm_summary.md").read_text().splitlines()
+    assert [line.split(" | ")[2] for line in table[2:]] == ["93.9%", "95.5%"]

@@ -114,7 +114,8 @@ def write_outputs(rows: list[dict[str, Any]], out: Path) -> list[Path]:
         ax.set_xlabel("lambda (idm.mask_weight)")
         ax.set_ylabel(label)
         ax.grid(True, alpha=0.3)
-    axes[0].legend(fontsize=8)
+    if swept:  # runs without a mask (ResNet rows) have no lambda to plot
+        axes[0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(png_path, dpi=100)
     plt.close(fig)
