@@ -24,6 +24,7 @@ Every validation of one run so far (accuracy, L1 and mask coverage per split, as
   python bench/idm_regime.py --root /work/exp/idm_regime --history resnet_72x64
 
 Run: python bench/idm_regime.py --root /work/exp/idm_regime [--only resnet_72x64,midm_72x64] [--steps N]
+     [--set trainer=gpu --set ...]   (Hydra overrides added to every run's command, e.g. to train on a GPU)
 """
 
 from __future__ import annotations
@@ -115,6 +116,8 @@ def main() -> None:
     parser.add_argument("--root", type=Path, default=Path("/work/exp/idm_regime"))
     parser.add_argument("--only", help="comma-separated run names (default: all, in order)")
     parser.add_argument("--steps", type=int, help="override the 30,000-step ceiling")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a Hydra override added to every run's command (repeatable), e.g. trainer=gpu")
     parser.add_argument("--replay", help="comma-separated finished runs to evaluate as replay policies")
     parser.add_argument("--replay-episodes", type=int, default=20, help="simulator episodes per run and split")
     parser.add_argument("--history", help="print every validation of this run (finished or not) and exit")
@@ -138,6 +141,7 @@ def main() -> None:
         command = [sys.executable, "-m", "vidar", "train", *RUNS[name], f"hydra.run.dir={run}", f"data.cache={root}/data"]
         if args.steps:
             command.append(f"idm.train.max_steps={args.steps}")
+        command += args.set
         print("$ " + " ".join(shlex.quote(c) for c in command), flush=True)
         start = time.perf_counter()
         done = subprocess.run(command)

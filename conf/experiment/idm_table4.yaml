@@ -15,6 +15,7 @@ data:
   root: ${data.cache}/sim/table4/transfer_cube_clean
   generate: {kind: sim, task: transfer_cube, episodes: 60, split: clean, seed: 0, height: 120, width: 160, frame_stride: 5}
   val_episodes: 4
+  episode_cache_mb: 256   # keep whole aggregated episodes (72x64: 1.1 MB each): one HDF5 read per episode, not per frame
   idm_eval:
     clean:
       root: ${data.cache}/sim/table4/heldout_clean
