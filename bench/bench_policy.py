@@ -21,7 +21,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from vidar.backbones.tiny_dit import TinyDiT
-from vidar.data.embodiment import ALOHA
+from vidar.embodiment import ALOHA
 from vidar.idm.resnet import ResNetIDM
 from vidar.policies.frames import FrameDecoder, steps_of
 from vidar.rerank import Candidates

@@ -33,7 +33,7 @@ import time
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from vidar.data.embodiment import ALOHA, get_embodiment  # noqa: E402
+from vidar.embodiment import ALOHA, get_embodiment  # noqa: E402
 from vidar.policies import EpisodeContext, build_policy  # noqa: E402
 from vidar.policies.remote import RemotePolicy  # noqa: E402
 from vidar.sim.env import Observation  # noqa: E402

@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
 from vidar.data.clips import FrameDataset
-from vidar.data.embodiment import get_embodiment
+from vidar.embodiment import get_embodiment
 from vidar.data.episode import Episode
 from vidar.data.hdf5 import list_episodes, write_episode
 from vidar.idm.masks import hard_mask, mask_panel, save_mask_panel

@@ -12,7 +12,7 @@ from torch.utils.data import DataLoader
 
 from vidar.data.clips import ClipDataset, FrameDataset, clip_frame_indices, clip_frame_times
 from vidar.data.datamodule import VideoDataModule
-from vidar.data.embodiment import get_embodiment
+from vidar.embodiment import get_embodiment
 from vidar.data.episode import Episode
 from vidar.data.hdf5 import write_episode
 from vidar.data.mixture import dataset_probabilities, mixture_sampler

@@ -6,7 +6,7 @@ import h5py
 import numpy as np
 import pytest
 
-from vidar.data.embodiment import get_embodiment
+from vidar.embodiment import get_embodiment
 from vidar.data.episode import Episode
 from vidar.data.hdf5 import list_episodes, read_episode, read_episode_meta, write_episode
 from vidar.data.observation import aggregate, build_prompt, layout
@@ -110,7 +110,8 @@ def test_act_file_with_one_camera_and_no_instruction(tmp_path):
     assert "episode_0.hdf5" in str(err.value) and "data.instruction" in str(err.value)
     meta = read_episode_meta(path)
     assert meta == {"num_steps": 5, "cameras": ["top"], "image_shapes": {"top": (5, 6, 8, 3)}, "instruction": None,
-                    "fps": 50.0, "embodiment": "aloha"}
+                    "fps": 50.0, "embodiment": "aloha", "sim": True, "state_dim": 14,
+                    "action_dim": 14}
 
 
 def test_real_aloha_camera_names_are_aliases(tmp_path):

@@ -101,14 +101,16 @@ def test_the_hub_sim_layout_one_top_camera_leaves_the_wrist_views_black(tmp_path
 def test_a_camera_map_feeds_views_from_any_key_and_rejects_unknown_views(tmp_path):
     root = F.write_v3(tmp_path / "ds", [8], {"observation.images.front": (32, 32), "observation.images.wrist": (32, 32)})
     with pytest.raises(DataError, match=r"none of the stored cameras.*data.cameras"):
-        open_episodes(root)[0].read()
-    mapped = open_episodes(root, cameras={"top": "observation.images.front", "left_wrist": ["missing", "wrist"]})[0]
+        open_episodes(root, embodiment="aloha")[0].read()
+    assert open_episodes(root)[0].embodiment().camera_names == ("front", "wrist")  # auto: the dataset's own cameras
+    mapped = open_episodes(root, cameras={"top": "observation.images.front", "left_wrist": ["missing", "wrist"]},
+                           embodiment="aloha")[0]
     ep = mapped.read()
     truth = np.stack([F.frame_of(0, t, 1, 32, 32) for t in range(8)]).astype(int)
     assert np.abs(ep.views["left_wrist"].astype(int) - truth).max() <= 8  # `wrist` was camera 1
     assert not ep.views["right_wrist"].any()
     with pytest.raises(DataError, match="views \\['gripper_cam'\\].*top, left_wrist, right_wrist"):
-        open_episodes(root, cameras={"gripper_cam": "observation.images.wrist"})
+        open_episodes(root, cameras={"gripper_cam": "observation.images.wrist"}, embodiment="aloha")
 
 
 def test_only_the_frames_a_clip_needs_are_decoded(tmp_path, monkeypatch):

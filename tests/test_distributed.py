@@ -81,7 +81,7 @@ def test_fsdp_preset_wraps_the_blocks_each_backbone_names(compose_config):
 
     # a model without blocks (the ResNet IDM) is one FSDP unit rather than an error
     cfg = compose_config("trainer=fsdp")
-    strategy = build_strategy(builders.plain(cfg.trainer.strategy), builders.build_idm(cfg.idm))
+    strategy = build_strategy(builders.plain(cfg.trainer.strategy), builders.build_idm(cfg.idm, "aloha"))
     assert "auto_wrap_policy" not in strategy.kwargs
 
 

@@ -9,7 +9,7 @@ import torch
 
 from vidar.data.augment import AugmentedDataset, FrameAugment, mirror_permutation
 from vidar.data.datamodule import FrameDataModule
-from vidar.data.embodiment import get_embodiment
+from vidar.embodiment import get_embodiment
 from vidar.data.observation import layout
 from vidar.data.synthetic import ensure_synthetic_dataset
 from vidar.errors import ConfigError

@@ -168,7 +168,7 @@ def test_checkpoint_reloads_and_validation_writes_mask_pictures(tmp_path: Path) 
 def test_midm_config_takes_idm_mask_weight(compose_config) -> None:
     cfg = compose_config("idm=midm", "idm.mask_weight=0.1")
     assert cfg.idm.params.mask_weight == 0.1
-    model = builders.build_idm(compose_config("idm=midm", "idm.params.width=4").idm)
+    model = builders.build_idm(compose_config("idm=midm", "idm.params.width=4").idm, "aloha")
     assert isinstance(model, MaskedIDM) and model.mask_weight == pytest.approx(3e-3)
 
 

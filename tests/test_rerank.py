@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from vidar import builders
-from vidar.data.embodiment import ALOHA
+from vidar.embodiment import ALOHA
 from vidar.errors import ConfigError
 from vidar.rerank import Candidates, Ranking, best_index
 from vidar.rerank.action import ActionReranker

@@ -20,7 +20,7 @@ from openpi_client.websocket_client_policy import WebsocketClientPolicy
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from vidar.data.embodiment import get_embodiment
+from vidar.embodiment import get_embodiment
 from vidar.errors import ConfigError
 from vidar.policies import EpisodeContext, build_policy
 from vidar.policies.base import act_batch, fork

@@ -111,7 +111,7 @@ def test_replay_policy_runs_the_idm_on_the_expert_frames_interpolated_to_50_hz(m
 
 def test_replay_policy_loads_the_idm_of_a_training_run(compose_config, tmp_path):
     cfg = compose_config()
-    model = build_idm(cfg.idm)
+    model = build_idm(cfg.idm, "aloha")
     model.normalizer.fit(torch.randn(8, 14))
     (tmp_path / "idm").mkdir()
     save_weights(IDMModule(model), tmp_path / "idm" / WEIGHTS, identity(cfg.idm))

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from vidar.backbones.tiny_dit import TinyDiT
-from vidar.data.embodiment import get_embodiment
+from vidar.embodiment import get_embodiment
 from vidar.data.observation import aggregate, build_prompt
 from vidar.data.synthetic import make_synthetic_episode
 from vidar.errors import ConfigError

@@ -53,10 +53,22 @@ def build_backbone(node: DictConfig) -> Backbone:
     return create_plugin("backbone", node, Backbone)
 
 
-def build_idm(node: DictConfig):
-    """The inverse dynamics model chosen by `idm=NAME`."""
+def build_idm(node: DictConfig, embodiment: Any = None):
+    """The inverse dynamics model chosen by `idm=NAME`; `idm.params.action_dim: null` takes the action size of
+    `embodiment` (a name or spec; `train` fills it in from the target data before saving the run's config)."""
+    from omegaconf import OmegaConf, open_dict
+
+    from vidar.embodiment import get_embodiment
     from vidar.idm.base import InverseDynamics
 
+    params = node.get("params") or {}
+    if "action_dim" in params and params.get("action_dim") is None:
+        if embodiment is None:
+            raise ConfigError("idm.params.action_dim is null and no embodiment gives it; set idm.params.action_dim "
+                              "or build the IDM for a target embodiment")
+        node = OmegaConf.create(plain(node))
+        with open_dict(node):
+            node.params.action_dim = get_embodiment(embodiment).action_dim
     return create_plugin("idm", node, InverseDynamics)
 
 

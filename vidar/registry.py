@@ -1,4 +1,5 @@
-"""The plugin registry: the one place that reads the entry points of backbones, IDMs, rerankers and policies.
+"""The plugin registry: the one place that reads the entry points of backbones, IDMs, rerankers, policies
+and embodiments.
 
 Listing reads names from package metadata without importing plugin code; a plugin is imported
 only when it is chosen, and a plugin that fails to import breaks only itself.
@@ -24,6 +25,7 @@ GROUPS: dict[str, str] = {
     "idm": "vidar.idms",
     "reranker": "vidar.rerankers",
     "policy": "vidar.policies",
+    "embodiment": "vidar.embodiments",
 }
 """Config group name -> entry-point group."""
 

@@ -21,6 +21,7 @@ from vidar.errors import ConfigError
 from vidar.stages import LAST, WEIGHTS, check_checkpoint, load_weights, read_run_config
 
 if TYPE_CHECKING:
+    from vidar.embodiment import EmbodimentSpec
     from vidar.idm.base import InverseDynamics
     from vidar.video.cache import EncodingCache
     from vidar.video.module import VideoDiffusionModule
@@ -111,7 +112,6 @@ def load_video(run: str | Path, stage: str | None = None, device: str | torch.de
 
 def load_idm(run: str | Path, device: str | torch.device | None = "auto") -> tuple[InverseDynamics, DictConfig]:
     """The trained IDM of a run (idm/weights.safetensors, else its latest checkpoint) and the run's config."""
-    from vidar.data.embodiment import get_embodiment
     from vidar.idm.module import IDMModule
 
     run = Path(str(run)).expanduser()
@@ -121,11 +121,37 @@ def load_idm(run: str | Path, device: str | torch.device | None = "auto") -> tup
     if weights is None:
         raise ConfigError(f"{folder / WEIGHTS} does not exist; train the IDM first: python -m vidar train "
                           f"target=idm hydra.run.dir={run}")
+    spec = run_embodiment(run, cfg)
     model = builders.build_idm(cfg.idm)
-    module = IDMModule(model, gripper_indices=get_embodiment(cfg.data.embodiment).gripper_indices)
+    if model.action_dim != spec.action_dim:
+        raise ConfigError(f"the IDM of {run} predicts {model.action_dim} actions but the run's embodiment "
+                          f"{spec.name!r} has {spec.action_dim}; its {EMBODIMENT_RECORD} and config.yaml disagree")
+    module = IDMModule(model, gripper_indices=spec.gripper_indices, tolerances=spec.tolerances.tolist())
     load_into(module, weights, cfg.idm)
     model.to(resolve_device(device)).eval()
     return model, cfg
+
+
+EMBODIMENT_RECORD = "embodiment.json"
+"""The target embodiment a run trained for (its spec, `EmbodimentSpec.to_dict`), written at the start of training."""
+
+
+def run_embodiment(run: str | Path, cfg: DictConfig | None = None) -> EmbodimentSpec:
+    """The embodiment a run's IDM and policies act for: its embodiment.json, else (runs from before the record)
+    the registered embodiment its config names."""
+    from vidar.embodiment import get_embodiment, spec_from_dict
+
+    run = Path(str(run)).expanduser()
+    record = run / EMBODIMENT_RECORD
+    if record.is_file():
+        try:
+            return spec_from_dict(json.loads(record.read_text()))
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"{record} is not readable JSON ({exc}); restore it from the run's config with the "
+                              "same data, or retrain") from None
+    cfg = cfg if cfg is not None else read_config(run)
+    name = cfg.data.get("embodiment")
+    return get_embodiment("aloha" if name in (None, "auto") else name)
 
 
 def has_idm(run: str | Path) -> bool:

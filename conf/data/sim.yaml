@@ -9,7 +9,11 @@ cameras: null                             # {view: stored key or [keys]}: which 
                                           # or .top -> top); views nothing feeds are black. Sources inherit it
 episodes: null                            # indices of the target episodes to use; null: all
 instruction: null                         # used when an episode records none (ACT's recorder)
-embodiment: aloha
+embodiment: auto                          # a registered robot (aloha, aloha_real, a plugin's; `python -m vidar list embodiment`),
+                                          # or auto: the data's own (an HDF5 file's attribute, else aloha; a LeRobot
+                                          # dataset's meta/info.json: robot type, cameras, state and action names, fps)
+robot: null                               # the robot's text in the prompt (null: the embodiment's)
+keys: null                                # LeRobot feature names of {state, action} (null: observation.state, action)
 generate:                                 # collect the missing episodes; null: a missing folder is an error
   kind: sim
   task: transfer_cube

@@ -6,7 +6,7 @@ params:
   width: 16          # channels of the U-Net's first level (doubling per level, capped at 16x)
   levels: 5          # down / up levels (paper: 5); inputs are padded to a multiple of 2**levels inside
   depth: 18          # timm resnet{depth} regressor, random init (paper: 50; 18 keeps CPU runs short)
-  action_dim: 14
+  action_dim: null   # the target embodiment's action size (14 for ALOHA)
   mask_weight: ${idm.mask_weight}
   open_bias: 1.0     # initial mask logit: most pixels start visible
   mask_stride: 1     # U-Net at 1/stride of the frame, logits upsampled (2 is ~4x cheaper at 180x160)

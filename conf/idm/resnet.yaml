@@ -2,7 +2,7 @@
 name: resnet
 params:
   depth: 18          # timm resnet{depth}; random init (nothing is downloaded)
-  action_dim: 14
+  action_dim: null   # the target embodiment's action size (14 for ALOHA)
   weights: null      # a local .safetensors / .pt file of timm resnet weights
 optim:
   lr: 5.0e-4         # paper: 5e-4, warm-up 6,000 of 60,000 steps, weight decay 1e-2

@@ -21,6 +21,7 @@ import torch
 from vidar.errors import ConfigError
 from vidar.policies.base import Policy
 from vidar.policies.replay import ReplayPolicy
+from vidar.policies.vidar import simulator_default
 from vidar.sim.evaluate import EVAL_SEED, check_task_split, evaluate_policy
 from vidar.training.distributed import in_every_rank_forward, sharded
 
@@ -61,7 +62,8 @@ class RunPolicyFactory(IDMReplayFactory):
     def __init__(self, data: Any, policy: Any, idm_run: str | None = None, frame_stride: int = 1,
                  chunk: int | None = 100, camera_height: int = 120, camera_width: int = 160) -> None:
         super().__init__(height=data.height, width=data.width, frame_stride=frame_stride, chunk=chunk,
-                         camera_height=camera_height, camera_width=camera_width, embodiment=data.embodiment)
+                         camera_height=camera_height, camera_width=camera_width,
+                         embodiment=simulator_default(data.get("embodiment")))
         self.data, self.policy, self.idm_run = data, policy, idm_run
         self._idm: tuple[str, Any] | None = None
 

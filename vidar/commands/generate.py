@@ -10,7 +10,7 @@ import torch
 from omegaconf import DictConfig
 
 from vidar.atomic import write_json
-from vidar.data.embodiment import get_embodiment
+from vidar.embodiment import get_embodiment
 from vidar.data.formats import EpisodeRef, as_episode
 from vidar.data.observation import aggregate, build_prompt
 from vidar.data.sources import target_episodes

@@ -18,7 +18,7 @@ load_triton_first()
 
 def serve(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     """Build `cfg.policy` and serve it until Ctrl-C (or `max_requests` replies); returns the server's counters."""
-    from vidar.data.embodiment import get_embodiment
+    from vidar.embodiment import get_embodiment
     from vidar.errors import ConfigError
     from vidar.policies import EpisodeContext, build_policy
     from vidar.serve.messages import RequestReader

@@ -10,15 +10,15 @@ from typing import Any
 
 import lightning as L
 from lightning.pytorch.utilities import rank_zero_only
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from vidar import builders
 from vidar.atomic import write_json
 from vidar.data.datamodule import FrameDataModule, VideoDataModule
-from vidar.data.embodiment import get_embodiment
-from vidar.data.sources import prepare_source, target_source
+from vidar.data.sources import prepare_source, target_embodiment, target_source
+from vidar.embodiment import EmbodimentSpec, is_simulator
 from vidar.errors import ConfigError
-from vidar.runs import identity, video_module
+from vidar.runs import EMBODIMENT_RECORD, identity, video_module
 from vidar.stages import RUN_CONFIG, StageResult, load_weights, run_stage
 from vidar.training.distributed import require_strategy, shards_parameters
 from vidar.video.cache import EncodingCache, backbone_key
@@ -42,7 +42,8 @@ def stage_sources(name: str, stage: DictConfig, data: DictConfig) -> list[dict[s
             f"stage {name} trains on data.mixture, which is empty; list datasets in data.mixture "
             "or leave the stage out: stage=[finetune]"
         )
-    return [prepare_source(s, data) for s in mixture]
+    sources = [prepare_source(s, data) for s in mixture]
+    return sources
 
 
 def video_datamodule(sources: list[dict[str, Any]], cfg: DictConfig) -> VideoDataModule:
@@ -50,7 +51,7 @@ def video_datamodule(sources: list[dict[str, Any]], cfg: DictConfig) -> VideoDat
     return VideoDataModule(
         sources, num_frames=d.num_frames, fps=d.fps, height=d.height, width=d.width, batch_size=d.batch_size,
         num_workers=d.num_workers, val_episodes=d.val_episodes, samples_per_episode=d.samples_per_episode,
-        seed=cfg.seed, embodiment=d.embodiment, episode_cache_mb=d.get("episode_cache_mb", 0),
+        seed=cfg.seed, episode_cache_mb=d.get("episode_cache_mb", 0),
     )
 
 
@@ -108,14 +109,15 @@ def train_idm(cfg: DictConfig, run_dir: Path) -> StageResult:
     from vidar.idm.evaluate import write_idm_summary
 
     d = cfg.data
-    spec = get_embodiment(d.embodiment)
+    spec = target_embodiment(d)
     module = IDMModule(model, lr=optim.get("lr", 5e-4), warmup_steps=optim.get("warmup_steps", 6000),
-                       weight_decay=optim.get("weight_decay", 1e-2), gripper_indices=spec.gripper_indices)
+                       weight_decay=optim.get("weight_decay", 1e-2), gripper_indices=spec.gripper_indices,
+                       tolerances=spec.tolerances.tolist())
     extra = [prepare_source(source, d) for source in settings.get("extra_data") or []]
     datamodule = FrameDataModule(
         [target_source(d), *extra], height=d.height, width=d.width, batch_size=settings.get("batch_size", 32),
         num_workers=d.num_workers, val_episodes=d.val_episodes, stride=settings.get("stride", 1), seed=cfg.seed,
-        embodiment=d.embodiment, augment=builders.plain(settings.get("augment")),
+        embodiment=spec, augment=builders.plain(settings.get("augment")),
         eval_sources={name: prepare_source(source, d) for name, source in (d.get("idm_eval") or {}).items()},
         episode_cache_mb=d.get("episode_cache_mb", 0), val_train_episodes=settings.get("val_train_episodes", 0),
     )
@@ -145,6 +147,42 @@ def evaluations(run_dir: Path) -> list[dict[str, Any]]:
     return found
 
 
+def for_embodiment(cfg: DictConfig, spec: EmbodimentSpec) -> None:
+    """Fit the run's config to its target embodiment: the IDM's action size, and no simulator work for a robot the
+    ALOHA simulator does not run (its held-out splits, its evaluation callback, simulator-made pre-training
+    sources are dropped, each with one line saying why)."""
+    with open_dict(cfg):
+        params = cfg.idm.setdefault("params", {})
+        if params.get("action_dim") is None:
+            params.action_dim = spec.action_dim
+        elif int(params.action_dim) != spec.action_dim:
+            raise ConfigError(f"idm.params.action_dim={params.action_dim} but the target embodiment {spec.name!r} has "
+                              f"{spec.action_dim} actions ({', '.join(spec.action_names[:4])}, ...); leave "
+                              "idm.params.action_dim=null to take the target's")
+        if spec.action_dim < 1 and cfg.target in ("idm", "all"):
+            raise ConfigError(f"the target data ({cfg.data.root}) stores no actions, so no IDM can learn them; train "
+                              "the video model only (target=video), or point data.root at episodes with actions")
+        if is_simulator(spec):
+            return
+        why = f"the target embodiment {spec.name!r} is not the simulator's ({cfg.data.root})"
+        if (cfg.get("callbacks") or {}).get("aloha_eval") is not None:
+            log.info("no ALOHA simulator evaluation: %s", why)
+            cfg.callbacks.aloha_eval = None
+        if cfg.data.get("idm_eval"):
+            log.info("no simulator held-out IDM splits (data.idm_eval): %s", why)
+            cfg.data.idm_eval = None
+        mixture = list(cfg.data.get("mixture") or [])
+        kept = [s for s in mixture if ((s.get("generate") or {}).get("kind")) != "sim"]
+        if len(kept) < len(mixture):
+            log.info("pre-training leaves out %d simulator-made ALOHA source(s) of data.mixture: %s (list them in "
+                     "data.mixture with their `generate` to pre-train on them anyway, after collecting them with "
+                     "`python -m vidar collect`)", len(mixture) - len(kept), why)
+            cfg.data.mixture = kept
+        if not kept and "pretrain" in (cfg.get("stage") or {}) and cfg.stage.pretrain.get("data") == "mixture":
+            log.info("no pre-training stage: data.mixture is empty for %s", spec.name)
+            del cfg.stage["pretrain"]
+
+
 def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     """Train what `cfg.target` names, in `run_dir`; returns (and writes) a summary."""
     if cfg.target not in TARGETS:
@@ -152,8 +190,11 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     require_strategy(cfg.trainer.get("strategy"))
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     run_dir.mkdir(parents=True, exist_ok=True)
+    spec = target_embodiment(cfg.data)
+    for_embodiment(cfg, spec)
     if rank_zero_only.rank == 0:  # written first, so a run still training can be generated from and evaluated
         OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=False)
+        write_json(run_dir / EMBODIMENT_RECORD, spec.to_dict())
     summary: dict[str, Any] = {"target": cfg.target, "run_dir": str(run_dir)}
     if cfg.target in ("idm", "all"):  # first: the video stages' simulator evaluation decodes with this IDM
         r = train_idm(cfg, run_dir)

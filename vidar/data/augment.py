@@ -27,7 +27,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 from torchvision.transforms import v2
 
-from vidar.data.embodiment import EmbodimentSpec, get_embodiment
+from vidar.embodiment import EmbodimentSpec, get_embodiment
 from vidar.errors import ConfigError
 
 MIRRORED_JOINTS = ("waist", "forearm_roll", "wrist_rotate")

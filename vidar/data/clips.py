@@ -13,9 +13,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from vidar.data.embodiment import get_embodiment
 from vidar.data.formats import EpisodeRef, as_episode
-from vidar.data.observation import aggregate, build_prompt
+from vidar.data.observation import aggregate, build_prompt, layout
+from vidar.embodiment import EmbodimentSpec
 from vidar.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
@@ -121,7 +121,7 @@ class _EpisodeStore:
         height: int,
         width: int,
         instruction: str | None,
-        embodiment: str,
+        embodiment: str | EmbodimentSpec | None,
         cache_bytes: int = 0,
     ) -> None:
         if not episodes:
@@ -129,8 +129,10 @@ class _EpisodeStore:
         self.episodes = [as_episode(e) for e in episodes]
         self.height, self.width = height, width
         self.instruction, self.embodiment, self.cache_bytes = instruction, embodiment, int(cache_bytes)
-        get_embodiment(embodiment)
         self.meta = [e.meta() for e in self.episodes]
+        self.specs = [e.embodiment(embodiment) for e in self.episodes]  # bad layouts fail here, before training
+        for spec in dict.fromkeys(self.specs):
+            layout(spec, height, width)
         for episode, meta in zip(self.episodes, self.meta):
             if meta["instruction"] is None and instruction is None:
                 raise DataError(
@@ -140,8 +142,12 @@ class _EpisodeStore:
         self._cached: OrderedDict[int, tuple[np.ndarray, np.ndarray, np.ndarray, str]] = OrderedDict()
         self.cached_bytes = 0
         self._too_big_warned = False
-        layout = f"{self.height}x{self.width}:{self.embodiment}"
-        self.fingerprints = [f"{episode.fingerprint()}:{layout}" for episode in self.episodes]
+        self.fingerprints = [f"{episode.fingerprint()}:{self.height}x{self.width}:{spec.name}:{hash_spec(spec)}"
+                             for episode, spec in zip(self.episodes, self.specs)]
+
+    def signal_dims(self) -> set[tuple[int | None, int | None]]:
+        """The distinct (state, action) sizes the episodes store (None where one stores none)."""
+        return {(m.get("state_dim"), m.get("action_dim")) for m in self.meta}
 
     @property
     def cached_episodes(self) -> list[int]:
@@ -163,7 +169,7 @@ class _EpisodeStore:
             entry = self._read(i, None)
             self._insert(i, entry)
         frames, action, qpos, prompt = entry
-        return frames[indices], action[indices], qpos[indices], prompt
+        return frames[indices], _rows(action, indices), _rows(qpos, indices), prompt
 
     def _insert(self, i: int, entry: tuple[np.ndarray, np.ndarray, np.ndarray, str]) -> None:
         """Keep `entry`, dropping least recently used episodes until the cache fits its budget."""
@@ -189,14 +195,26 @@ class _EpisodeStore:
     def _read(self, i: int, indices: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
         """Read (some steps of) episode i and aggregate its views."""
         ep = self.episodes[i].read(instruction=self.instruction, embodiment=self.embodiment, frames=indices)
-        spec = get_embodiment(ep.embodiment)
+        spec = self.specs[i]
         frames = aggregate(ep.views, spec, self.height, self.width)
-        return frames, ep.action, ep.qpos, build_prompt(spec, ep.instruction)
+        return frames, ep.action, ep.qpos, build_prompt(spec, ep.instruction, ep.present)
 
 
-def _entry_bytes(entry: tuple[np.ndarray, np.ndarray, np.ndarray, str]) -> int:
+def hash_spec(spec: EmbodimentSpec) -> str:
+    """A short digest of what the prompt and the frame take from a spec (robot text, cameras, roles)."""
+    import hashlib
+
+    text = repr((spec.robot, [(c.name, c.role) for c in spec.cameras]))
+    return hashlib.sha1(text.encode()).hexdigest()[:8]
+
+
+def _rows(values: np.ndarray | None, indices: np.ndarray) -> np.ndarray | None:
+    return None if values is None else values[indices]
+
+
+def _entry_bytes(entry: tuple[np.ndarray, np.ndarray | None, np.ndarray | None, str]) -> int:
     """Memory of a cached episode's arrays."""
-    return sum(a.nbytes for a in entry[:3])
+    return sum(a.nbytes for a in entry[:3] if a is not None)
 
 
 class ClipDataset(Dataset):
@@ -214,12 +232,13 @@ class ClipDataset(Dataset):
         height: int,
         width: int,
         instruction: str | None = None,
-        embodiment: str = "aloha",
+        embodiment: str | EmbodimentSpec | None = None,
         samples_per_episode: int = 1,
         seed: int = 0,
         cache: bool | None = None,
         random_start: bool = True,
         episode_cache_mb: float = 0.0,
+        signals: bool = True,
     ) -> None:
         if num_frames < 1 or not fps > 0 or samples_per_episode < 1:
             raise DataError(
@@ -231,6 +250,8 @@ class ClipDataset(Dataset):
         self.num_frames, self.fps = num_frames, float(fps)
         self.samples_per_episode, self.seed = samples_per_episode, seed
         self.random_start = random_start
+        self.signals = bool(signals)
+        """Whether items carry `actions` and `qpos` (when the episodes store them; a mixture of robots drops them)."""
         self.epoch = 0
         self._warned: set[int] = set()
 
@@ -272,15 +293,17 @@ class ClipDataset(Dataset):
             )
         stored = blend_frames(positions, indices, steps)
         frames, action, qpos, prompt = self.store.load(episode_idx, stored)
-        frames, action, qpos = (resample(v, positions, stored) for v in (frames, action, qpos))
-        return {
-            "video": to_model_range(frames),
+        item = {
+            "video": to_model_range(resample(frames, positions, stored)),
             "prompt": prompt,
-            "actions": torch.from_numpy(np.ascontiguousarray(action)),
-            "qpos": torch.from_numpy(np.ascontiguousarray(qpos)),
             "frame_indices": torch.from_numpy(indices),
             "clip_key": f"{self.store.fingerprints[episode_idx]}|{','.join(f'{p:g}' for p in positions.tolist())}",
         }
+        if self.signals:
+            for key, values in (("actions", action), ("qpos", qpos)):
+                if values is not None:
+                    item[key] = torch.from_numpy(np.ascontiguousarray(resample(values, positions, stored)))
+        return item
 
 
 class FrameDataset(Dataset):
@@ -294,7 +317,7 @@ class FrameDataset(Dataset):
         episodes: Sequence[EpisodeRef | Path],
         height: int,
         width: int,
-        embodiment: str = "aloha",
+        embodiment: str | EmbodimentSpec | None = None,
         stride: int = 1,
         cache: bool | None = None,
         episode_cache_mb: float = 0.0,
@@ -303,6 +326,18 @@ class FrameDataset(Dataset):
             raise DataError(f"frame stride must be >= 1, got {stride}; fix the IDM data stride")
         budget = episode_cache_bytes(episode_cache_mb, cache)
         self.store = _EpisodeStore(episodes, height, width, "", embodiment, budget)
+        for episode, meta in zip(self.store.episodes, self.store.meta):
+            if meta.get("action_dim") is None or meta.get("state_dim") is None:
+                raise DataError(f"{episode.label}: stores no {'actions' if meta.get('action_dim') is None else 'state'}; "
+                                "the inverse dynamics model trains on episodes with both (a video-only source can "
+                                "feed the video model only: list it in data.mixture, not as the IDM's data)")
+        self.embodiment = self.store.specs[0]
+        """The action layout every item follows (the first episode's; the others must share it)."""
+        for episode, spec in zip(self.store.episodes, self.store.specs):
+            if spec.action_names != self.embodiment.action_names:
+                raise DataError(f"{episode.label}: embodiment {spec.name!r} has actions {list(spec.action_names)}, "
+                                f"but {self.store.episodes[0].label} has {self.embodiment.name!r}'s "
+                                f"{list(self.embodiment.action_names)}; an IDM learns one robot's actions")
         self.items = [(i, t) for i, m in enumerate(self.store.meta) for t in range(0, m["num_steps"], stride)]
 
     def __len__(self) -> int:

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from vidar.atomic import plain_dir_mode
-from vidar.data.embodiment import get_embodiment
+from vidar.embodiment import get_embodiment
 from vidar.data.episode import Episode
 from vidar.data.formats import EpisodeRef, detect_format, open_episodes
 from vidar.errors import ConfigError, DataError

@@ -49,7 +49,7 @@ def parse_sources(sources: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
 
 
 def split_episodes(
-    sources: list[dict[str, Any]], val_episodes: int, embodiment: str = "aloha"
+    sources: list[dict[str, Any]], val_episodes: int, embodiment: Any = None
 ) -> tuple[list[list[EpisodeRef]], list[EpisodeRef]]:
     """Episodes per source for training, and the last `val_episodes` of the first source for validation."""
     train = [source_episodes(s, embodiment) for s in sources]
@@ -84,7 +84,7 @@ class _SourcesDataModule(L.LightningDataModule, ABC):
         val_episodes: int,
         seed: int,
         episode_cache_mb: float = 0.0,
-        embodiment: str = "aloha",
+        embodiment: Any = None,
     ) -> None:
         super().__init__()
         self.sources = parse_sources(sources)
@@ -146,12 +146,28 @@ class VideoDataModule(_SourcesDataModule):
         val_episodes: int = 1,
         samples_per_episode: int = 4,
         seed: int = 0,
-        embodiment: str = "aloha",
+        embodiment: Any = None,
         episode_cache_mb: float = 0.0,
     ) -> None:
         super().__init__(sources, batch_size, num_workers, val_episodes, seed, episode_cache_mb, embodiment)
         self.num_frames, self.fps, self.height, self.width = num_frames, fps, height, width
         self.samples_per_episode = samples_per_episode
+
+    def setup(self, stage: str | None = None) -> None:
+        """The datasets; clips carry `actions` / `qpos` only when every source stores them at one size (the video
+        model needs neither; a mixture of robots or a video-only source cannot stack them into one batch)."""
+        if self.train_sets:
+            return
+        super().setup(stage)
+        sets = [*self.train_sets, *([self.val_set] if self.val_set is not None else [])]
+        dims = set().union(*(d.store.signal_dims() for d in sets))
+        if len(dims) > 1 or any(None in pair for pair in dims):
+            log.info("video clips carry no actions / qpos: the sources store %s (state, action) entries per step",
+                     sorted(dims, key=str))
+            for dataset in sets:
+                dataset.signals = False
+        robots = sorted({spec.name for d in sets for spec in d.store.specs})
+        log.info("video data: embodiments %s", ", ".join(robots))
 
     def _build(self, episodes: list[EpisodeRef], source: dict[str, Any], train: bool) -> Dataset:
         """Random-start clips for training, evenly spread fixed starts for validation."""

@@ -11,14 +11,15 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from vidar.data.cameras import CameraMap, match_cameras, parse_camera_map
-from vidar.data.embodiment import get_embodiment
+from vidar.data.cameras import camera_roles, match_cameras, parse_camera_map
 from vidar.data.episode import Episode
+from vidar.embodiment import ALOHA, EmbodimentSpec, get_embodiment
 from vidar.errors import ConfigError, DataError
 
 FORMATS = ("auto", "hdf5", "lerobot")
@@ -27,19 +28,48 @@ FORMATS = ("auto", "hdf5", "lerobot")
 LEROBOT_INFO = "meta/info.json"
 
 
+@dataclass(frozen=True)
+class SourceOptions:
+    """How a data source's episodes are read: camera map, embodiment, prompt overrides, signal keys.
+
+    `embodiment` is a registered name or spec, or None / `auto`: the data's own (an HDF5 file's
+    `embodiment` attribute, else ALOHA; a LeRobot dataset's `meta/info.json`). `robot` and the camera map's
+    roles replace the spec's prompt texts. `keys` maps `state` / `action` to the stored feature names.
+    """
+
+    cameras: Mapping[str, Any] | None = None
+    embodiment: str | EmbodimentSpec | None = None
+    robot: str | None = None
+    keys: Mapping[str, str | None] | None = None
+
+    @property
+    def explicit(self) -> str | EmbodimentSpec | None:
+        """The embodiment the source names, or None when it is read from the data."""
+        return None if self.embodiment in (None, AUTO) else self.embodiment
+
+
+AUTO = "auto"
+SIGNAL_KEYS = ("state", "action")
+
+
 class EpisodeRef(ABC):
     """One stored episode: its metadata, and the frames and signals of any of its steps on demand.
 
-    A format implements `label`, `_load_meta`, `read_views`, `read_signals` and `fingerprint`; `read`
-    composes them into an `Episode` with the embodiment's views (missing ones black).
+    A format implements `label`, `_load_meta`, `data_embodiment`, `read_views`, `read_signals` and
+    `fingerprint`; `read` composes them into an `Episode` with the embodiment's views (missing ones black).
     """
 
     camera_prefix = ""
     """What the format puts before a camera's name in its keys (LeRobot: `observation.images.`)."""
 
-    def __init__(self, cameras: CameraMap | None = None) -> None:
-        self.cameras = cameras
+    def __init__(self, options: SourceOptions | Mapping[str, Any] | None = None) -> None:
+        if options is None or isinstance(options, SourceOptions):
+            self.options = options or SourceOptions()
+        else:  # a bare camera map, as before sources had options
+            self.options = SourceOptions(cameras=options)
         self._meta: dict[str, Any] | None = None
+        self._spec: EmbodimentSpec | None = None
+        self._camera_map: dict[str, tuple[str, ...]] | None = None
 
     @property
     @abstractmethod
@@ -49,19 +79,28 @@ class EpisodeRef(ABC):
     @abstractmethod
     def _load_meta(self) -> dict[str, Any]:
         """num_steps, cameras (stored keys), image_shapes {key: (T,H,W,3)}, instruction (or None), fps,
-        fps_from_file, embodiment (or None when not recorded)."""
+        fps_from_file, embodiment (the recorded name, or None), state_dim / action_dim (None when not stored)."""
+
+    def data_embodiment(self, default: str | EmbodimentSpec | None) -> EmbodimentSpec:
+        """The embodiment the data itself records (its recorded name, else `default`, else ALOHA)."""
+        return get_embodiment(self.meta()["embodiment"] or default or ALOHA)
 
     @abstractmethod
     def read_views(self, keys: Sequence[str], order: Any) -> dict[str, np.ndarray]:
         """Frames uint8 [N,H,W,3] of stored cameras `keys` at steps `order` (a slice or sorted unique indices)."""
 
     @abstractmethod
-    def read_signals(self, order: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """(qpos, action, qvel or None), float32 [N, D], at steps `order`."""
+    def read_signals(self, order: Any) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+        """(qpos, action, qvel), float32 [N, D] each or None when not stored, at steps `order`."""
 
     @abstractmethod
     def fingerprint(self) -> str:
         """What the episode's content depends on (files, sizes, mtimes): changes when it is re-recorded."""
+
+    @property
+    def cameras(self) -> Mapping[str, Any] | None:
+        """The source's camera map node, as given."""
+        return self.options.cameras
 
     def meta(self) -> dict[str, Any]:
         """The episode's metadata (read once)."""
@@ -69,20 +108,51 @@ class EpisodeRef(ABC):
             self._meta = self._load_meta()
         return self._meta
 
+    def embodiment(self, default: str | EmbodimentSpec | None = None) -> EmbodimentSpec:
+        """The episode's embodiment with the source's prompt overrides, checked against what the episode stores.
+
+        The source's named embodiment, else `default`, else the data's own; an HDF5 file's recorded name wins.
+        """
+        if self._spec is None:
+            try:
+                spec = self.data_embodiment(self.options.explicit or (None if default in (None, AUTO) else default))
+                spec = spec.described(self.options.robot, camera_roles(self.options.cameras, spec))
+                self._camera_map = parse_camera_map(self.options.cameras, spec)
+            except DataError as e:
+                raise DataError(f"{self.label}: {e}") from None
+            self._check_dims(spec)
+            self._spec = spec
+        return self._spec
+
+    def _check_dims(self, spec: EmbodimentSpec) -> None:
+        """The stored state / action sizes against the spec's: a mismatch names both and the fix."""
+        meta = self.meta()
+        for field, stored, wanted in (("action", meta.get("action_dim"), spec.action_dim),
+                                      ("state", meta.get("state_dim"), spec.state_dim)):
+            if stored is not None and wanted and stored != wanted:
+                raise DataError(
+                    f"{self.label}: field `{field}` has {stored} entries per step but embodiment {spec.name!r} uses "
+                    f"{wanted}; set the source's `embodiment` to this robot's (or `auto` to read it from the data)"
+                )
+
     def actions(self) -> np.ndarray:
         """All actions float32 [T, D], read without decoding a frame."""
-        return self.read_signals(slice(None))[1]
+        action = self.read_signals(slice(None))[1]
+        if action is None:
+            raise DataError(f"{self.label}: stores no actions; the inverse dynamics model trains on episodes with "
+                            "actions (a video-only source can feed the video model only)")
+        return action
 
     def read(
         self,
         instruction: str | None = None,
-        embodiment: str | None = None,
+        embodiment: str | EmbodimentSpec | None = None,
         fps: float | None = None,
         frames: Sequence[int] | None = None,
     ) -> Episode:
         """The episode (only steps `frames` when given) with the embodiment's views; missing views are black.
 
-        The episode's own instruction, embodiment and fps win; the arguments fill in what it does not record.
+        The episode's own instruction and fps win; the arguments fill in what it does not record.
         """
         meta = self.meta()
         text = meta["instruction"] if meta["instruction"] is not None else instruction
@@ -91,25 +161,22 @@ class EpisodeRef(ABC):
                 f"{self.label}: no instruction recorded (files from ACT's recorder have none); "
                 "set data.instruction (or the source's `instruction`) to the task text"
             )
-        name = meta["embodiment"] or embodiment or "aloha"
-        try:
-            spec = get_embodiment(name)
-        except DataError as e:
-            raise DataError(f"{self.label}: {e}") from None
-        found = match_cameras(self.label, meta["cameras"], spec, self.cameras, self.camera_prefix)
+        spec = self.embodiment(embodiment)
+        found = match_cameras(self.label, meta["cameras"], spec, self._camera_map, self.camera_prefix)
         order, inverse = frame_selection(self.label, frames, meta["num_steps"])
         stored = self.read_views(sorted(set(found.values())), order)
         views = {view: stored[key][inverse] for view, key in found.items()}
         black = np.zeros_like(next(iter(views.values())))
-        qpos, action, qvel = self.read_signals(order)
+        qpos, action, qvel = (None if v is None else v[inverse] for v in self.read_signals(order))
         episode = Episode(
             views={view: views.get(view, black) for view in spec.camera_names},
-            qpos=qpos[inverse],
-            action=action[inverse],
+            qpos=qpos,
+            action=action,
             instruction=text,
-            embodiment=name,
+            embodiment=spec.name,
             fps=meta["fps"] if fps is None or meta["fps_from_file"] else float(fps),
-            qvel=None if qvel is None else qvel[inverse],
+            qvel=qvel,
+            present=tuple(view for view in spec.camera_names if view in found),
         )
         return episode.validate(self.label)
 
@@ -146,26 +213,48 @@ def open_episodes(
     format: str = "auto",
     cameras: Mapping[str, Any] | None = None,
     episodes: Sequence[int] | None = None,
-    embodiment: str = "aloha",
+    embodiment: str | EmbodimentSpec | None = None,
+    robot: str | None = None,
+    keys: Mapping[str, str | None] | None = None,
 ) -> list[EpisodeRef]:
     """The episodes of the dataset in `root` (only the indices `episodes` when given), in order.
 
-    `cameras` ({view: stored key or [keys]}) says which stored camera feeds each view of `embodiment`;
-    by default a view is fed by the camera named like it or one of its aliases.
+    `cameras` ({view: stored key, [keys] or {key, role}}) says which stored camera feeds each view of the
+    embodiment; by default a view is fed by the camera named like it or one of its aliases. `embodiment`
+    (a name or spec; None / `auto`: the data's own), `robot` and `keys` are the source's (`SourceOptions`).
+    Only the selected episodes' files are checked and read.
     """
     if format not in FORMATS:
         raise ConfigError(f"data format {format!r} is not one of {', '.join(FORMATS)}; set data.format "
                           "(or the source's `format`)")
-    camera_map = parse_camera_map(cameras, get_embodiment(embodiment))
+    options = SourceOptions(cameras, embodiment, robot, _signal_keys(keys))
+    if options.explicit is not None:
+        get_embodiment(options.explicit)  # an unknown name fails before any file is read
     kind = detect_format(root) if format == "auto" else format
     if kind == "lerobot":
         from vidar.data.lerobot import LeRobotFolder
 
-        return LeRobotFolder(root).episodes(episodes, camera_map)
+        refs = LeRobotFolder(root, options.keys).episodes(episodes, options)
+        if refs:
+            refs[0].embodiment()  # a camera map or embodiment that does not fit the data fails here
+        return refs
+    if options.keys:
+        raise ConfigError(f"{root}: `keys` maps LeRobot feature names; ACT HDF5 files keep /observations/qpos and "
+                          "/action (drop the source's `keys`)")
     from vidar.data.hdf5 import Hdf5Episode, list_episodes
 
     files = list_episodes(root)
-    return [Hdf5Episode(files[i], camera_map) for i in _positions(root, episodes, len(files))]
+    return [Hdf5Episode(files[i], options) for i in _positions(root, episodes, len(files))]
+
+
+def _signal_keys(keys: Mapping[str, str | None] | None) -> dict[str, str | None] | None:
+    """A source's `keys` node ({state: KEY, action: KEY}, null: not stored), checked."""
+    if keys is None:
+        return None
+    if not isinstance(keys, Mapping) or set(keys) - set(SIGNAL_KEYS):
+        raise ConfigError(f"a source's `keys` maps {' and '.join(SIGNAL_KEYS)} to stored feature names (null: the "
+                          f"data has none), e.g. {{state: state, action: actions}}; got {keys!r}")
+    return {k: (None if v is None else str(v)) for k, v in keys.items()}
 
 
 def _positions(root: str | Path, episodes: Sequence[int] | None, count: int) -> list[int]:

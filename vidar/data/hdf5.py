@@ -14,10 +14,9 @@ import h5py
 import numpy as np
 
 from vidar.atomic import atomic_path
-from vidar.data.cameras import CameraMap
-from vidar.data.embodiment import get_embodiment
 from vidar.data.episode import Episode
-from vidar.data.formats import EpisodeRef
+from vidar.data.formats import EpisodeRef, SourceOptions
+from vidar.embodiment import get_embodiment
 from vidar.errors import DataError
 
 log = logging.getLogger(__name__)
@@ -58,7 +57,7 @@ def write_episode_parts(path: str | Path, parts: Iterable[Episode], compress: bo
 
 def _create_layout(f: h5py.File, first: Episode, compress: bool) -> None:
     """Root attributes and growable datasets shaped after the episode's first part."""
-    f.attrs["sim"] = True
+    f.attrs["sim"] = bool(first.sim)
     f.attrs["instruction"] = first.instruction
     f.attrs["embodiment"] = first.embodiment
     f.attrs["fps"] = float(first.fps)
@@ -69,9 +68,11 @@ def _create_layout(f: h5py.File, first: Episode, compress: bool) -> None:
             chunks=(1, *view.shape[1:]), compression="gzip" if compress else None,
             compression_opts=4 if compress else None,
         )
-    dim = first.action.shape[1]
-    for field in (QPOS, QVEL, ACTION):
-        f.create_dataset(field, shape=(0, dim), maxshape=(None, dim), dtype=np.float32, chunks=True)
+    signals = {QPOS: first.qpos, QVEL: _qvel(first), ACTION: first.action}
+    for field, value in signals.items():
+        if value is not None:
+            dim = value.shape[1]
+            f.create_dataset(field, shape=(0, dim), maxshape=(None, dim), dtype=np.float32, chunks=True)
 
 
 def _append(path: Path, f: h5py.File, part: Episode, start: int) -> None:
@@ -80,15 +81,26 @@ def _append(path: Path, f: h5py.File, part: Episode, start: int) -> None:
     if set(part.views) != set(images):
         raise DataError(f"{path}: a part of the episode has cameras {sorted(part.views)}, the first had "
                         f"{sorted(images)}; every part needs the same cameras")
-    qvel = part.qvel if part.qvel is not None else np.zeros_like(part.qpos)
     stop = start + part.num_steps
+    signals = [(field, data) for field, data in ((QPOS, part.qpos), (QVEL, _qvel(part)), (ACTION, part.action))]
+    if any((field in f) != (data is not None) for field, data in signals):
+        raise DataError(f"{path}: a part of the episode has signals {[k for k, d in signals if d is not None]}, the "
+                        f"first had {[k for k, _ in signals if k in f]}; every part needs the same")
     for dataset, data in [*((images[n], v) for n, v in part.views.items()),
-                          (f[QPOS], part.qpos), (f[QVEL], qvel), (f[ACTION], part.action)]:
+                          *((f[field], data) for field, data in signals if data is not None)]:
         if dataset.shape[1:] != data.shape[1:]:
             raise DataError(f"{path}: a part of the episode has `{dataset.name}` rows of shape {data.shape[1:]}, "
                             f"the first had {dataset.shape[1:]}; every part needs the same shapes")
         dataset.resize(stop, axis=0)
         dataset[start:stop] = data
+
+
+def _qvel(part: Episode) -> np.ndarray | None:
+    """The velocities to store: ACT's loader reads /observations/qvel beside qpos, so zeros stand in when none
+    were recorded (a video-only episode stores neither)."""
+    if part.qvel is not None or part.qpos is None:
+        return part.qvel
+    return np.zeros_like(part.qpos)
 
 
 def read_episode(
@@ -118,8 +130,8 @@ def read_episode_meta(path: str | Path) -> dict[str, Any]:
 class Hdf5Episode(EpisodeRef):
     """An episode file in ACT's HDF5 layout (plus vidar's instruction / embodiment / fps attributes)."""
 
-    def __init__(self, path: Path, cameras: CameraMap | None = None) -> None:
-        super().__init__(cameras)
+    def __init__(self, path: Path, options: SourceOptions | Mapping[str, Any] | None = None) -> None:
+        super().__init__(options)
         self.path = Path(path)
 
     def __repr__(self) -> str:
@@ -139,8 +151,7 @@ class Hdf5Episode(EpisodeRef):
 
     def read_signals(self, order: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         with _reading(self.path) as f:
-            qvel = _read(f, QVEL, order) if QVEL in f else None
-            return _read(f, QPOS, order), _read(f, ACTION, order), qvel
+            return tuple(_read(f, field, order) if field in f else None for field in (QPOS, ACTION, QVEL))
 
     def fingerprint(self) -> str:
         stat = self.path.stat()
@@ -196,21 +207,25 @@ def _attr(f: h5py.File, name: str) -> Any:
 
 def _meta(path: Path, f: h5py.File) -> dict[str, Any]:
     """Check the layout (required datasets and their lengths) and return the episode's metadata."""
-    for field in (ACTION, QPOS):
-        if field not in f or not isinstance(f[field], h5py.Dataset):
-            raise DataError(f"{path}: missing dataset `{field}`; this is not a complete ACT/vidar episode file")
-    steps = f[ACTION].shape[0] if f[ACTION].ndim == 2 else None
-    if steps is None:
-        raise DataError(f"{path}: dataset `{ACTION}` must be 2-D [T, D], got shape {f[ACTION].shape}")
+    for field in (ACTION, QPOS, QVEL):
+        if field in f and (not isinstance(f[field], h5py.Dataset) or f[field].ndim != 2):
+            raise DataError(f"{path}: `{field}` must be a 2-D dataset [T, D]; this is not an ACT/vidar episode file")
+    images = f.get(IMAGES)
+    if not isinstance(images, h5py.Group) or len(images) == 0:
+        raise DataError(f"{path}: no camera images under `{IMAGES}`; an episode needs at least one camera")
+    if ACTION in f:
+        steps = f[ACTION].shape[0]
+    elif QPOS in f:
+        raise DataError(f"{path}: has `{QPOS}` but no `{ACTION}`; record the actions (a video-only file stores "
+                        "neither)")
+    else:  # video only: the video model trains on it
+        steps = next(iter(images.values())).shape[0]
     for field in (QPOS, QVEL):
         if field in f and f[field].shape[:1] != (steps,):
             raise DataError(
                 f"{path}: dataset `{field}` has shape {f[field].shape} but `{ACTION}` has {steps} steps; "
                 "the file is inconsistent, re-collect it"
             )
-    images = f.get(IMAGES)
-    if not isinstance(images, h5py.Group) or len(images) == 0:
-        raise DataError(f"{path}: no camera images under `{IMAGES}`; an episode needs at least one camera")
     for name, ds in images.items():
         if not isinstance(ds, h5py.Dataset):
             raise DataError(f"{path}: `{IMAGES}/{name}` is a group, not an image dataset; move it out of `{IMAGES}`")
@@ -234,6 +249,9 @@ def _meta(path: Path, f: h5py.File) -> dict[str, Any]:
         "fps": float(fps) if fps is not None else ACT_FPS,
         "fps_from_file": fps is not None,
         "embodiment": embodiment or None,
+        "sim": _attr(f, "sim"),
+        "state_dim": int(f[QPOS].shape[1]) if QPOS in f else None,
+        "action_dim": int(f[ACTION].shape[1]) if ACTION in f else None,
     }
 
 

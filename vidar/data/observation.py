@@ -6,18 +6,18 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from vidar.data.embodiment import EmbodimentSpec
+from vidar.embodiment import VIEWS, EmbodimentSpec
 from vidar.errors import DataError
 
 Region = tuple[int, int, int, int]
 
 
 def layout(spec: EmbodimentSpec, height: int, width: int) -> dict[str, Region]:
-    """Region (top, bottom, left, right) of each camera: the first on the top 2/3, the rest side by side below."""
+    """Region (top, bottom, left, right) of each camera in the unified frame's VIEWS slots: the first camera on
+    the top 2/3, the next ones side by side below at half width. Slots a robot has no camera for stay black,
+    so every embodiment's frame has the same layout."""
     cams = spec.camera_names
-    if len(cams) == 1:
-        return {cams[0]: (0, height, 0, width)}
-    below = len(cams) - 1
+    below = VIEWS - 1
     if height % 3 or width % below:
         raise DataError(
             f"observation size {height}x{width} (height x width) does not fit embodiment {spec.name!r}: "
@@ -68,9 +68,10 @@ def aggregate(views: dict[str, np.ndarray], spec: EmbodimentSpec, height: int, w
     return out
 
 
-def build_prompt(spec: EmbodimentSpec, task: str) -> str:
-    """The paper's prompt: style and camera roles, then robot and task."""
-    roles = [cam.role for cam in spec.cameras]
+def build_prompt(spec: EmbodimentSpec, task: str, present: tuple[str, ...] | None = None) -> str:
+    """The paper's prompt: style and the roles of the views that exist (`present`; all by default), then robot
+    and task."""
+    roles = [cam.role for cam in spec.cameras if present is None or cam.name in present] or [spec.cameras[0].role]
     if len(roles) == 1:
         views = f"one view: {roles[0]}"
     else:

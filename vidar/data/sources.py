@@ -50,7 +50,7 @@ def _generate(root: Path, generate: dict[str, Any]) -> None:
         raise ConfigError(f"data generate.kind={kind!r} is not one of {', '.join(GENERATORS)}")
 
 
-SOURCE_KEYS = ("instruction", "weight", "format", "cameras", "episodes")
+SOURCE_KEYS = ("instruction", "weight", "format", "cameras", "episodes", "embodiment", "robot", "keys")
 """What a source node may say besides its `root` and `generate` (see vidar.data.datamodule.parse_sources)."""
 
 
@@ -84,22 +84,46 @@ def prepare_source(source: DictConfig | dict, data: DictConfig | None = None) ->
 
 
 def target_source(data: DictConfig) -> dict[str, Any]:
-    """The target demonstrations: data.root (+ data.generate, instruction, format, cameras, episodes)."""
+    """The target demonstrations: data.root (+ data.generate, instruction, format, cameras, episodes, embodiment,
+    robot, keys)."""
     return prepare_source({"root": data.root, "generate": data.get("generate"),
                            **{key: data.get(key) for key in SOURCE_KEYS if key != "weight"}})
 
 
-def source_episodes(source: dict[str, Any], embodiment: str = "aloha") -> list[Any]:
-    """The episodes of a prepared source as EpisodeRefs, in any format."""
-    from vidar.data.formats import open_episodes
+def source_episodes(source: dict[str, Any], embodiment: Any = None) -> list[Any]:
+    """The episodes of a prepared source as EpisodeRefs, in any format; `embodiment` is the default for a
+    source that names none (None: the data's own)."""
+    from vidar.data.formats import AUTO, open_episodes
 
+    own = source.get("embodiment")
     return open_episodes(source["root"], source.get("format") or "auto", source.get("cameras"),
-                         source.get("episodes"), embodiment)
+                         source.get("episodes"), embodiment if own in (None, AUTO) else own,
+                         source.get("robot"), source.get("keys"))
 
 
 def target_episodes(data: DictConfig) -> list[Any]:
     """The target demonstrations as EpisodeRefs (made first when data.generate says how)."""
-    return source_episodes(target_source(data), data.get("embodiment") or "aloha")
+    return source_episodes(target_source(data))
+
+
+def target_embodiment(data: DictConfig, episodes: list[Any] | None = None) -> Any:
+    """The target's embodiment: data.embodiment when it names one, else the target episodes' own, which must
+    agree (an IDM and a policy act for one robot). Made first when data.generate says how."""
+    from vidar.embodiment import get_embodiment
+
+    episodes = target_episodes(data) if episodes is None else episodes
+    if not episodes:
+        named = data.get("embodiment")
+        return get_embodiment(named if named not in (None, "auto") else "aloha")
+    specs = {}
+    for episode in episodes:
+        specs.setdefault(episode.embodiment().action_names, (episode, episode.embodiment()))
+    if len(specs) > 1:
+        (a, sa), (b, sb) = list(specs.values())[:2]
+        raise ConfigError(f"the target episodes hold more than one robot: {a.label} is {sa.name!r} "
+                          f"({sa.action_dim} actions), {b.label} is {sb.name!r} ({sb.action_dim}); the IDM and the "
+                          "policy act for one robot: point data.root at one robot's episodes")
+    return next(iter(specs.values()))[1]
 
 
 DEFAULT_CAMERA = (120, 160)

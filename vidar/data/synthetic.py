@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vidar.data.embodiment import get_embodiment
+from vidar.embodiment import get_embodiment
 from vidar.data.episode import Episode
 from vidar.data.hdf5 import write_episode
 

@@ -11,7 +11,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from vidar.atomic import write_json
-from vidar.data.embodiment import EmbodimentSpec
+from vidar.embodiment import EmbodimentSpec
 from vidar.idm.base import InverseDynamics
 from vidar.idm.masks import hard_mask, mask_panel, save_mask_panel
 from vidar.idm.metrics import action_metrics
@@ -34,7 +34,8 @@ def split_metrics(model: InverseDynamics, dataset: Dataset, spec: EmbodimentSpec
         targets.append(batch["action"].float())
         if "mask" in output.aux:
             coverage.append(hard_mask(output.aux).mean(dim=(1, 2, 3)).cpu())
-    metrics = action_metrics(torch.cat(preds), torch.cat(targets), spec.gripper_indices)
+    metrics = action_metrics(torch.cat(preds), torch.cat(targets), spec.gripper_indices,
+                             tolerances=spec.tolerances.tolist())
     return {
         "items": len(dataset), "accuracy": float(metrics["accuracy"]),
         "accuracy_joints": float(metrics["accuracy/joints"]), "accuracy_grippers": float(metrics["accuracy/grippers"]),

@@ -16,12 +16,14 @@ def action_metrics(
     gripper_indices: Sequence[int],
     joint_tol: float = 0.06,
     gripper_tol: float = 0.6,
+    tolerances: Sequence[float] | None = None,
 ) -> dict[str, Tensor]:
     """Accuracy, mean L1 and per-dimension L1 (`l1/<index>`) of real-unit actions [B, A].
 
     A prediction counts as accurate when every joint is within `joint_tol` and every gripper
-    within `gripper_tol` of the target (both arms), as in the paper. `accuracy/joints` and
-    `accuracy/grippers` report each half of the criterion alone.
+    within `gripper_tol` of the target (both arms), as in the paper; `tolerances` (one per entry, an
+    embodiment's `tolerances`) replaces both. `accuracy/joints` and `accuracy/grippers` report each half
+    of the criterion alone.
     """
     if pred.shape != target.shape or pred.ndim != 2:
         raise ConfigError(
@@ -35,8 +37,16 @@ def action_metrics(
     error = (pred.detach().float() - target.detach().float()).abs()
     is_gripper = torch.zeros(dim, dtype=torch.bool, device=error.device)
     is_gripper[grippers] = True
-    joints_ok = (error[:, ~is_gripper] < joint_tol).all(dim=1)
-    grippers_ok = (error[:, is_gripper] < gripper_tol).all(dim=1)
+    if tolerances is None:
+        tol = torch.where(is_gripper, torch.tensor(float(gripper_tol)), torch.tensor(float(joint_tol)))
+    else:
+        tol = torch.as_tensor(list(tolerances), dtype=error.dtype)
+        if tol.shape != (dim,):
+            raise ConfigError(f"action_metrics got {tol.numel()} tolerances for {dim} action dimensions")
+    tol = tol.to(device=error.device, dtype=error.dtype)
+    ok = error < tol
+    joints_ok = ok[:, ~is_gripper].all(dim=1)
+    grippers_ok = ok[:, is_gripper].all(dim=1)
     metrics = {
         "accuracy": (joints_ok & grippers_ok).float().mean(),
         "accuracy/joints": joints_ok.float().mean(),

@@ -46,6 +46,7 @@ class IDMModule(L.LightningModule):
         total_steps: int | None = None,
         gripper_indices: Sequence[int] = (6, 13),
         mask_images: int = 4,
+        tolerances: Sequence[float] | None = None,
     ) -> None:
         super().__init__()
         if not lr > 0:
@@ -56,6 +57,7 @@ class IDMModule(L.LightningModule):
             raise ConfigError(f"idm total_steps must be a positive integer or null, got {total_steps}")
         self.model = model
         self.gripper_indices = tuple(int(i) for i in gripper_indices)
+        self.tolerances = None if tolerances is None else tuple(float(t) for t in tolerances)
         self.mask_images = int(mask_images)
         self._mask_rows: dict[str, Tensor] = {}
         self.save_hyperparameters(ignore=["model"])
@@ -106,7 +108,7 @@ class IDMModule(L.LightningModule):
         output = self.model(frames)
         loss, _ = self.model.loss(output, actions)
         pred = self.model.normalizer.denormalize(output.actions)
-        metrics = action_metrics(pred, actions.to(pred.dtype), self.gripper_indices)
+        metrics = action_metrics(pred, actions.to(pred.dtype), self.gripper_indices, tolerances=self.tolerances)
         split = self._split_name(dataloader_idx)
         size, prefix = frames.shape[0], f"idm/{split}_"
         self.log(prefix + "accuracy", metrics.pop("accuracy"), prog_bar=dataloader_idx == 0, batch_size=size,

@@ -4,6 +4,7 @@
 test-time scaling) register under the entry-point group `vidar.policies`, as a third party's would.
 """
 
-from vidar.policies.base import ACTION_DIM, ChunkedPlan, EpisodeContext, Policy, build_policy, check_chunk
+from vidar.policies.base import ChunkedPlan, Policy, build_policy, embodiment_of
+from vidar.protocol import EpisodeContext, Observation, check_chunk
 
-__all__ = ["ACTION_DIM", "ChunkedPlan", "EpisodeContext", "Policy", "build_policy", "check_chunk"]
+__all__ = ["ChunkedPlan", "EpisodeContext", "Observation", "Policy", "build_policy", "check_chunk", "embodiment_of"]

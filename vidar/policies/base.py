@@ -1,9 +1,10 @@
 """The policy protocol: what the simulator evaluation (and `vidar serve`) asks of every policy.
 
 A policy is reset at the start of every episode with an `EpisodeContext` and then asked, again and
-again, for a chunk of actions: `act(observation, instruction)` returns float [n, 14] absolute joint
-positions (ALOHA layout, grippers 0 closed .. 1 open) that the evaluator executes open-loop, one
-per 50 Hz simulator step, before it calls `act` again with the observation reached. An empty chunk
+again, for a chunk of actions: `act(observation, instruction)` returns float [n, action_dim] actions of
+the policy's embodiment (its `embodiment` attribute, an `EmbodimentSpec`; the simulator's ALOHA when it
+has none: 14 absolute joint positions, grippers 0 closed .. 1 open) that the evaluator executes
+open-loop, one per control step (50 Hz in the simulator), before it calls `act` again with the observation reached. An empty chunk
 ends the episode. A policy whose actions come from imagined video (pi = I o G) may also define
 `imagined_frames()`; the evaluator then writes its imagined frames beside the executed ones.
 
@@ -27,34 +28,19 @@ from __future__ import annotations
 
 import copy
 import importlib
-import json
 import logging
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from vidar import registry
-from vidar.errors import ConfigError, DataError
-
-if TYPE_CHECKING:  # the simulator imports MuJoCo; keep `import vidar.policies` light
-    from vidar.sim.env import Observation
+from vidar.embodiment import ALOHA, EmbodimentSpec
+from vidar.errors import ConfigError
+from vidar.protocol import EpisodeContext, Observation
 
 log = logging.getLogger(__name__)
-
-ACTION_DIM = 14
-
-
-@dataclass(frozen=True)
-class EpisodeContext:
-    """What a policy is told at the start of an episode."""
-
-    task: str
-    seed: int
-    split: str = "clean"
-    instruction: str = ""
 
 
 @runtime_checkable
@@ -65,20 +51,21 @@ class Policy(Protocol):
         """Start a new episode (scene seed, split, task and instruction in `context`)."""
 
     def act(self, observation: Observation, instruction: str) -> np.ndarray:
-        """The next chunk of absolute joint actions, float [n, 14], executed open-loop; n = 0 ends the episode."""
+        """The next chunk of actions, float [n, action_dim] of its embodiment, executed open-loop; n = 0 ends
+        the episode."""
 
 
 PolicyFactory = Callable[[DictConfig], Policy]
 
 
 class ChunkedPlan:
-    """A precomputed open-loop plan [T, 14] handed out `chunk` rows at a time (the rest when chunk is None)."""
+    """A precomputed open-loop plan [T, A] handed out `chunk` rows at a time (the rest when chunk is None)."""
 
     def __init__(self, chunk: int | None = None) -> None:
         if chunk is not None and int(chunk) < 1:
             raise ConfigError(f"policy.chunk must be a positive number of steps or null, got {chunk}")
         self.chunk = None if chunk is None else int(chunk)
-        self.plan = np.zeros((0, ACTION_DIM), dtype=np.float32)
+        self.plan = np.zeros((0, 0), dtype=np.float32)
         self.cursor = 0
 
     def start(self, plan: np.ndarray) -> None:
@@ -96,6 +83,12 @@ class ChunkedPlan:
             rows = np.concatenate([rows, np.repeat(self.plan[-1:], n - len(rows), axis=0)])
         self.cursor += n
         return rows
+
+
+def embodiment_of(policy: Policy) -> EmbodimentSpec:
+    """The embodiment whose actions a policy emits: its `embodiment` attribute, else the simulator's ALOHA."""
+    spec = getattr(policy, "embodiment", None)
+    return spec if isinstance(spec, EmbodimentSpec) else ALOHA
 
 
 def fork(policy: Policy) -> Policy:
@@ -137,21 +130,3 @@ def _import_factory(path: str) -> PolicyFactory:
         return getattr(importlib.import_module(module_name), attr)
     except (ImportError, AttributeError) as exc:
         raise ConfigError(f"policy '{path}': cannot import the factory ({type(exc).__name__}: {exc})") from exc
-
-
-def check_chunk(chunk: Any, source: str = "policy") -> np.ndarray:
-    """A policy's chunk as float64 [n, 14]; anything else is a DataError naming the policy."""
-    try:
-        array = np.asarray(chunk, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise DataError(f"{source}.act() returned {type(chunk).__name__}, not an array of actions: {exc}") from exc
-    if array.size == 0:
-        return np.zeros((0, ACTION_DIM))
-    if array.ndim == 1 and array.shape[0] == ACTION_DIM:
-        array = array[None]
-    if array.ndim != 2 or array.shape[1] != ACTION_DIM:
-        raise DataError(f"{source}.act() must return actions [n, {ACTION_DIM}], got shape {array.shape}")
-    if not np.isfinite(array).all():
-        raise DataError(f"{source}.act() returned NaN or inf actions (rows "
-                        f"{json.dumps(np.nonzero(~np.isfinite(array).all(1))[0][:5].tolist())})")
-    return array

@@ -8,13 +8,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 from omegaconf import DictConfig
 
+from vidar.embodiment import EmbodimentSpec, get_embodiment
 from vidar.errors import ConfigError
-from vidar.policies.base import ChunkedPlan, EpisodeContext, Policy
+from vidar.policies.base import ChunkedPlan, Policy
 from vidar.policies.frames import CONTROL_FPS, FrameDecoder, to_control_rate
+from vidar.protocol import EpisodeContext, Observation
 
 if TYPE_CHECKING:
     from vidar.idm.base import InverseDynamics
-    from vidar.sim.env import Observation
 
 log = logging.getLogger(__name__)
 
@@ -38,18 +39,17 @@ class ReplayPolicy:
         chunk: int | None = 100,
         camera_height: int = 120,
         camera_width: int = 160,
-        embodiment: str = "aloha",
+        embodiment: str | EmbodimentSpec = "aloha",
         batch_size: int = 64,
         precision: str = "32",
     ) -> None:
-        from vidar.data.embodiment import get_embodiment
         from vidar.data.observation import layout
 
         if int(frame_stride) < 1:
             raise ConfigError(f"policy.frame_stride must be a positive integer, got {frame_stride}")
         self.model = model
         self.decoder = FrameDecoder(model, batch_size, precision)
-        self.spec = get_embodiment(embodiment)
+        self.spec = self.embodiment = get_embodiment(embodiment)
         self.height, self.width = int(height), int(width)
         layout(self.spec, self.height, self.width)  # checks that the size fits the embodiment
         self.camera_height, self.camera_width = int(camera_height), int(camera_width)
@@ -95,7 +95,7 @@ class ReplayPolicy:
 def build(node: DictConfig) -> Policy:
     """policy=replay policy.run=RUN: the run's IDM, its input size and its episodes' camera size."""
     from vidar.data.sources import camera_size
-    from vidar.runs import load_idm
+    from vidar.runs import load_idm, run_embodiment
 
     if not node.get("run"):
         raise ConfigError("policy=replay needs policy.run=RUN, the folder of a training run with "
@@ -108,5 +108,5 @@ def build(node: DictConfig) -> Policy:
         model, height=node.get("height") or train_cfg.data.height, width=node.get("width") or train_cfg.data.width,
         frame_stride=node.get("frame_stride", 1), chunk=node.get("chunk", 100),
         camera_height=camera[0], camera_width=camera[1],
-        embodiment=train_cfg.data.embodiment, precision=str(node.get("precision", "32")),
+        embodiment=run_embodiment(node.run, train_cfg), precision=str(node.get("precision", "32")),
     )

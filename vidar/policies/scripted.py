@@ -2,15 +2,11 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 from omegaconf import DictConfig
 
-from vidar.policies.base import ChunkedPlan, EpisodeContext, Policy
-
-if TYPE_CHECKING:
-    from vidar.sim.env import Observation
+from vidar.policies.base import ChunkedPlan, Policy
+from vidar.protocol import EpisodeContext, Observation
 
 
 class ScriptedPolicy:

@@ -23,16 +23,16 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from vidar.data.clips import clip_frame_times
-from vidar.data.embodiment import get_embodiment
+from vidar.embodiment import EmbodimentSpec, get_embodiment
 from vidar.data.observation import aggregate, build_prompt, layout
 from vidar.errors import ConfigError
-from vidar.policies.base import EpisodeContext, Policy
-from vidar.policies.frames import CONTROL_FPS, FrameDecoder, module_device, steps_of, to_control_rate
+from vidar.policies.base import Policy
+from vidar.policies.frames import FrameDecoder, module_device, steps_of, to_control_rate
+from vidar.protocol import EpisodeContext, Observation
 from vidar.rerank.base import Candidates, Reranker
 from vidar.video.io import to_uint8_frames
 
 if TYPE_CHECKING:
-    from vidar.sim.env import Observation
     from vidar.video.pipeline import VideoPipeline
 
 log = logging.getLogger(__name__)
@@ -68,7 +68,7 @@ class VidarPolicy:
         mode: str = "receding_horizon",
         replan_every: int | None = None,
         seed: int = 0,
-        embodiment: str = "aloha",
+        embodiment: str | EmbodimentSpec = "aloha",
     ) -> None:
         if mode not in MODES:
             raise ConfigError(f"policy.mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -78,7 +78,7 @@ class VidarPolicy:
         if int(candidates) < 1:
             raise ConfigError(f"policy.candidates (K) must be a positive integer, got {candidates}")
         self.pipeline, self.decoder, self.reranker = pipeline, decoder, reranker
-        self.spec = get_embodiment(embodiment)
+        self.spec = self.embodiment = get_embodiment(embodiment)
         self.height, self.width = int(height), int(width)
         layout(self.spec, self.height, self.width)
         self.num_frames, self.fps = int(num_frames), float(fps)
@@ -93,7 +93,7 @@ class VidarPolicy:
             raise ConfigError(f"policy.replan_every must be between 1 and num_frames - 1 = {self.num_frames - 1} "
                               f"frames, got {replan_every}")
         self.execute_frames = execute
-        self.execute_steps = steps_of(execute, self.fps)
+        self.execute_steps = steps_of(execute, self.fps, self.spec.control_hz)
         self.seed = int(seed)
         self.history = True  # keep every plan, imagined frame and the first candidates (eval's videos, info)
         self.reset(EpisodeContext("", 0))
@@ -130,7 +130,7 @@ class VidarPolicy:
             return chunk
         self.chunks.append(entry)
         frames = to_uint8_frames(plan.videos[plan.chosen])
-        step_frames = np.minimum(np.round(np.arange(len(chunk)) * self.fps / CONTROL_FPS).astype(int), len(frames) - 1)
+        step_frames = np.minimum(np.round(np.arange(len(chunk)) * self.fps / self.spec.control_hz).astype(int), len(frames) - 1)
         self._imagined.extend(frames[step_frames])
         if entry["chunk"] == 0:
             self._first_candidates = np.stack([to_uint8_frames(video) for video in plan.videos])
@@ -229,7 +229,7 @@ class VidarPolicy:
             chosen, scores, details = 0, [0.0], [{}]
         reranked = time.perf_counter()
         actions = candidates.actions()[chosen] if candidates.decoded else self.decoder(videos[chosen])
-        plan = to_control_rate(actions.numpy(), clip_frame_times(self.num_frames, self.fps))
+        plan = to_control_rate(actions.numpy(), clip_frame_times(self.num_frames, self.fps), self.spec.control_hz)
         done = time.perf_counter()
         timing = {"generation": generation, "rerank": reranked - start, "decode": done - reranked,
                   "total": generation + done - start}
@@ -245,10 +245,12 @@ def build_reranker(node: DictConfig | None) -> Reranker | None:
     return builders.build_reranker(node)
 
 
-def from_parts(module, idm: torch.nn.Module, data: DictConfig, node: DictConfig | dict) -> VidarPolicy:
+def from_parts(module, idm: torch.nn.Module, data: DictConfig, node: DictConfig | dict,
+               embodiment: str | EmbodimentSpec | None = None) -> VidarPolicy:
     """A VidarPolicy over a live video module and IDM (the training callback), or ones loaded from runs.
 
-    `data` is the video run's data node (clip rate, frame size, embodiment); `node` the policy settings.
+    `data` is the video run's data node (clip rate, frame size); `node` the policy settings; `embodiment` the
+    robot it acts for (the IDM's run's; by default the one data.embodiment names, `auto` being the simulator's).
     """
     node = node if OmegaConf.is_config(node) else OmegaConf.create(node)
     pipeline = module.pipeline(steps=node.get("steps"), guidance_scale=node.get("guidance_scale"),
@@ -260,13 +262,21 @@ def from_parts(module, idm: torch.nn.Module, data: DictConfig, node: DictConfig 
         height=node.get("height") or data.height, width=node.get("width") or data.width,
         num_frames=node.get("num_frames") or data.num_frames, fps=data.fps,
         candidates=node.get("candidates", 4), mode=str(node.get("mode", "receding_horizon")),
-        replan_every=node.get("replan_every"), seed=node.get("seed", 0), embodiment=data.embodiment,
+        replan_every=node.get("replan_every"), seed=node.get("seed", 0),
+        embodiment=embodiment if embodiment is not None else simulator_default(data.get("embodiment")),
     )
+
+
+def simulator_default(name: str | None) -> str:
+    """The embodiment a policy evaluated in the simulator acts for when the config says `auto`: the simulator's."""
+    from vidar.embodiment import SIMULATOR
+
+    return SIMULATOR if name in (None, "auto") else str(name)
 
 
 def build(node: DictConfig) -> Policy:
     """policy=vidar policy.run=RUN [policy.idm_run=RUN2]: the run's video model and IDM (or another run's)."""
-    from vidar.runs import has_idm, load_idm, load_video
+    from vidar.runs import has_idm, load_idm, load_video, run_embodiment
 
     if not node.get("run"):
         raise ConfigError("policy=vidar needs policy.run=RUN, a `python -m vidar train` run with a trained video "
@@ -281,4 +291,4 @@ def build(node: DictConfig) -> Policy:
         raise ConfigError(f"the IDM of {idm_run} reads {idm_cfg.data.height}x{idm_cfg.data.width} frames but the "
                           f"video model of {node.run} imagines {cfg.data.height}x{cfg.data.width}; "
                           "use runs of one size")
-    return from_parts(module, idm, cfg.data, node)
+    return from_parts(module, idm, cfg.data, node, run_embodiment(idm_run, idm_cfg))

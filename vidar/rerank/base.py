@@ -18,7 +18,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from vidar.data.embodiment import ALOHA, EmbodimentSpec
+from vidar.embodiment import ALOHA, EmbodimentSpec
 from vidar.errors import ConfigError
 
 

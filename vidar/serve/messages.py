@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from vidar.data.embodiment import EmbodimentSpec
+from vidar.embodiment import EmbodimentSpec
 from vidar.data.observation import resize
 from vidar.errors import VidarError
 from vidar.policies.base import ACTION_DIM, EpisodeContext

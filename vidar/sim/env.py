@@ -12,7 +12,7 @@ import collections
 import logging
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+
 
 import mujoco
 import numpy as np
@@ -24,7 +24,9 @@ from gym_aloha.tasks import sim as gym_sim
 from gym_aloha.tasks import sim_end_effector as gym_ee
 from gym_aloha.utils import sample_box_pose, sample_insertion_pose
 
+from vidar.embodiment import ALOHA
 from vidar.errors import ConfigError, DataError
+from vidar.protocol import CONTROL_HZ, Observation
 from vidar.sim.scene import SceneParams, apply_scene, check_split, sample_scene, scene_model
 
 logger = logging.getLogger(__name__)
@@ -36,10 +38,10 @@ TASKS: dict[str, str] = {
     ),
 }
 CAMERAS = ("top", "left_wrist", "right_wrist")
-FPS = 50
+FPS = int(CONTROL_HZ)
 MAX_REWARD = 4
-ACTION_DIM = 14
-GRIPPER_INDICES = (6, 13)
+ACTION_DIM = ALOHA.action_dim
+GRIPPER_INDICES = ALOHA.gripper_indices
 # gym-aloha renders shadows with a 4096 map for 640 px wide frames; smaller frames keep that texel density.
 _SHADOW_TEXELS_PER_PIXEL = 4096 / 640
 
@@ -110,17 +112,6 @@ def _environment(physics: dm_mujoco.Physics, task) -> control.Environment:
     """dm_control environment stepping at gym-aloha's DT (50 Hz), as gym-aloha builds it."""
     return control.Environment(physics, task, time_limit=float("inf"), control_timestep=DT,
                                n_sub_steps=None, flat_observation=False)
-
-
-@dataclass
-class Observation:
-    """One step: qpos/qvel [14] float32 (grippers normalised), images {camera: uint8 [H,W,3]} if rendered."""
-
-    qpos: np.ndarray
-    qvel: np.ndarray
-    images: dict[str, np.ndarray] = field(default_factory=dict)
-    reward: int = 0
-    step: int = 0
 
 
 class _RewardTracking:

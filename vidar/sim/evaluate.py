@@ -17,7 +17,9 @@ from tqdm.auto import tqdm
 
 from vidar.atomic import write_json
 from vidar.errors import ConfigError
-from vidar.policies.base import EpisodeContext, Policy, check_chunk
+from vidar.embodiment import ALOHA, is_simulator
+from vidar.policies.base import Policy, embodiment_of
+from vidar.protocol import EpisodeContext, check_chunk
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +68,12 @@ def evaluate_policy(
     from vidar.video.io import write_mp4
 
     check_task_split(task, split)
+    spec = embodiment_of(policy)
+    if not is_simulator(spec):
+        raise ConfigError(f"policy {policy_name or type(policy).__name__} acts for embodiment {spec.name!r} "
+                          f"({spec.action_dim} actions: {', '.join(spec.action_names[:3])}, ...), which the ALOHA "
+                          f"simulator does not run; evaluate it on its own robot (`vidar serve`), or evaluate a run "
+                          f"trained on the simulator's {ALOHA.name!r} episodes")
     if int(episodes) < 1:
         raise ConfigError(f"episodes must be a positive integer, got {episodes}")
     if video_view not in VIDEO_VIEWS:
@@ -154,7 +162,7 @@ def run_episode(
     frames: list[tuple[int, dict[str, np.ndarray]]] = [(0, _copy(observation.images))] if record else []
     steps, done = 0, False
     while not done and steps < max_steps:
-        chunk = check_chunk(policy.act(observation, instruction), source)
+        chunk = check_chunk(policy.act(observation, instruction), ALOHA.action_dim, source)
         if len(chunk) == 0:
             break
         for i, action in enumerate(chunk):
@@ -193,7 +201,7 @@ def _copy(images: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 def rollout_frames(frames: Sequence[tuple[int, dict[str, np.ndarray]]], view: str) -> np.ndarray:
     """Executed frames uint8 [N, H', W', 3]: the three views aggregated (H' = 3H/2) or the top camera."""
-    from vidar.data.embodiment import get_embodiment
+    from vidar.embodiment import get_embodiment
     from vidar.data.observation import aggregate
 
     if view == "top":

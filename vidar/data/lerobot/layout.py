@@ -9,13 +9,19 @@ tasks in `meta/tasks.parquet` (the task text is the table's index).
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 from typing import Any
 
+from vidar.embodiment import flat_names
 from vidar.errors import DataError
+
+log = logging.getLogger(__name__)
 
 INFO = "meta/info.json"
 VERSIONS = ("v2.0", "v2.1", "v3.0")
+MAJORS = {"v2": "v2.1", "v3": "v3.0"}
+"""Known major versions and the layout a newer minor of each is read as (with a warning)."""
 IMAGE_PREFIX = "observation.images."
 STATE, ACTION, VELOCITY = "observation.state", "action", "observation.velocity"
 TIMESTAMP, FRAME_INDEX, EPISODE_INDEX, INDEX, TASK_INDEX = "timestamp", "frame_index", "episode_index", "index", "task_index"
@@ -45,7 +51,12 @@ def load_info(root: Path) -> dict[str, Any]:
     if not isinstance(info, dict):
         raise DataError(f"{path}: must hold a JSON object, got {type(info).__name__}")
     version = info.get("codebase_version")
-    if version not in VERSIONS:
+    major = str(version).split(".", 1)[0] if isinstance(version, str) else None
+    if version not in VERSIONS and major in MAJORS and _minor(version) > _minor(MAJORS[major]):
+        log.warning("%s: LeRobot codebase version %s is newer than the %s vidar knows; reading it with the %s "
+                    "layout", path, version, MAJORS[major], MAJORS[major])
+        info = {**info, "codebase_version": MAJORS[major]}
+    elif version not in VERSIONS:
         raise DataError(
             f"{path}: LeRobot codebase version {version!r} is not supported (vidar reads {', '.join(VERSIONS)}); "
             "download a v3.0 revision of it or convert it with LeRobot's own conversion scripts "
@@ -59,13 +70,12 @@ def load_info(root: Path) -> dict[str, Any]:
     return info
 
 
-def flat_names(names: Any) -> list[str] | None:
-    """A feature's `names` as a flat list: a list as it is, {"motors": [...]} (the hub's ALOHA sets) unwrapped."""
-    if names is None:
-        return None
-    if isinstance(names, dict):
-        return [str(n) for group in names.values() for n in (group if isinstance(group, list) else [group])]
-    return [str(n) for n in names]
+def _minor(version: str) -> int:
+    """The minor number of `vX.Y` (-1 when it has none)."""
+    try:
+        return int(version.split(".", 1)[1])
+    except (IndexError, ValueError):
+        return -1
 
 
 def vector_size(feature: dict[str, Any]) -> int:

@@ -1,16 +1,19 @@
 """Reading a local LeRobot dataset (codebase v2.0, v2.1 or v3.0) with pyarrow and PyAV.
 
-`LeRobotFolder(root)` reads the metadata once and checks what can be checked without decoding: the
-version, that every declared feature is a column of the parquet files (with its size), that every
-camera's video exists and, in v3.0, covers its episode. Each episode is then an `EpisodeRef`
-(`LeRobotEpisode`): `observation.state` is the qpos, `action` the action, `observation.velocity` the
-qvel when recorded, the episode's task the instruction, info.json's fps the rate. Frames are decoded
+`LeRobotFolder(root)` reads the metadata once; `episodes(indices)` checks, for the selected episodes only
+(a partial download serves the episodes it holds), what can be checked without decoding: that every
+declared feature is a column of their parquet files (with its size), that every camera's video exists
+and, in v3.0, covers its episode. Each episode is then an `EpisodeRef` (`LeRobotEpisode`):
+`observation.state` is the qpos, `action` the action (other feature names through `keys`, either may
+be absent for a video-only dataset), `observation.velocity` the qvel when recorded, the robot the
+embodiment info.json describes (`vidar.embodiment.from_lerobot_info`) unless the source names one, the episode's task the instruction, info.json's fps the rate. Frames are decoded
 lazily, only the steps asked for, by the timestamps in the parquet (plus the episode's offset in a
 v3.0 video file); an episode's signals are read once per process and kept in a small LRU.
 """
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import logging
@@ -23,10 +26,10 @@ from typing import Any
 
 import numpy as np
 
-from vidar.data.cameras import CameraMap
-from vidar.data.formats import EpisodeRef
+from vidar.data.formats import EpisodeRef, SourceOptions
 from vidar.data.lerobot import layout as L
 from vidar.data.lerobot.video import open_reader
+from vidar.embodiment import EmbodimentSpec, from_lerobot_info, get_embodiment
 from vidar.errors import DataError
 
 log = logging.getLogger(__name__)
@@ -61,7 +64,7 @@ class EpisodeEntry:
 class LeRobotFolder:
     """A local LeRobot dataset: metadata, episodes, and their signals and frames on demand."""
 
-    def __init__(self, root: str | Path) -> None:
+    def __init__(self, root: str | Path, keys: dict[str, str | None] | None = None) -> None:
         self.root = Path(root).expanduser()
         if not self.root.is_dir():
             raise DataError(f"LeRobot dataset folder {self.root} does not exist; download it there or fix data.root")
@@ -69,10 +72,14 @@ class LeRobotFolder:
         self.version = str(self.info["codebase_version"])
         self.fps = float(self.info["fps"])
         self.features: dict[str, dict[str, Any]] = self.info["features"]
-        for key in (L.STATE, L.ACTION):
-            if key not in self.features:
-                raise DataError(f"{self.root / L.INFO}: declares no `{key}` feature; vidar needs the robot's "
-                                f"`{L.STATE}` and `{L.ACTION}` (declared: {', '.join(self.features)})")
+        keys = dict(keys or {})
+        self.signal_keys: dict[str, str | None] = {}
+        for name, default in (("state", L.STATE), ("action", L.ACTION)):
+            key = keys.get(name, default)
+            if name in keys and key is not None and key not in self.features:
+                raise DataError(f"{self.root / L.INFO}: declares no `{key}` feature (keys.{name}); its features are: "
+                                f"{', '.join(self.features)}")
+            self.signal_keys[name] = key if key in self.features else None
         self.video_keys = [k for k, f in self.features.items() if f.get("dtype") == "video"]
         self.image_keys = [k for k, f in self.features.items() if f.get("dtype") == "image"]
         if not self.video_keys and not self.image_keys:
@@ -84,7 +91,7 @@ class LeRobotFolder:
         if declared is not None and int(declared) != len(self.entries):
             raise DataError(f"{self.root / L.INFO} declares {declared} episodes but the episode metadata lists "
                             f"{len(self.entries)}; the dataset is incomplete, download it again")
-        self._check_files()
+        self._checked: set[int] = set()
         self._signals: OrderedDict[tuple[int, int], dict[str, np.ndarray]] = OrderedDict()
 
     def __getstate__(self) -> dict[str, Any]:
@@ -97,8 +104,29 @@ class LeRobotFolder:
         """Every camera feature: videos, then images stored in the parquet."""
         return self.video_keys + self.image_keys
 
-    def episodes(self, indices: Sequence[int] | None = None, cameras: CameraMap | None = None) -> list[LeRobotEpisode]:
-        """The episodes with `indices` (all by default) as EpisodeRefs; an index out of range is a DataError."""
+    @functools.cached_property
+    def embodiment(self) -> EmbodimentSpec:
+        """The robot info.json describes: the registered embodiment its `robot_type` names when that one's action
+        size matches and one of its cameras is stored (the hub's ALOHA sets read as `aloha`), else the spec read
+        from info.json (robot type, cameras, state and action names, fps)."""
+        derived = from_lerobot_info(self.info, str(self.root / L.INFO), self.signal_keys["state"],
+                                    self.signal_keys["action"], self.camera_keys, L.IMAGE_PREFIX)
+        robot_type = str(self.info.get("robot_type") or "")
+        try:
+            named = get_embodiment(robot_type) if robot_type and ":" not in robot_type else None
+        except DataError:
+            named = None
+        if named is not None and named.action_dim == derived.action_dim and named.state_dim == derived.state_dim:
+            stored = set(self.camera_keys) | {k.removeprefix(L.IMAGE_PREFIX) for k in self.camera_keys}
+            if any(name in stored for cam in named.cameras for name in (cam.name, *cam.aliases)):
+                log.info("%s: robot_type %r is the registered embodiment %r", self.root, robot_type, named.name)
+                return named
+        return derived
+
+    def episodes(self, indices: Sequence[int] | None = None,
+                 options: SourceOptions | None = None) -> list[LeRobotEpisode]:
+        """The episodes with `indices` (all by default) as EpisodeRefs, their files checked; an index out of range
+        is a DataError. Only these episodes' files are looked at (a partial download serves the ones it has)."""
         by_index = {entry.index: i for i, entry in enumerate(self.entries)}
         wanted = list(by_index) if indices is None else list(indices)
         missing = [i for i in wanted if i not in by_index]
@@ -107,7 +135,9 @@ class LeRobotFolder:
             span = f"{known[0]}-{known[-1]}" if known else "none"
             raise DataError(f"episode indices {missing} are out of range: {self.root / L.INFO} declares "
                             f"{len(known)} episodes ({span}); fix data.episodes (or the source's `episodes`)")
-        return [LeRobotEpisode(self, by_index[i], cameras) for i in wanted]
+        selected = [self.entries[by_index[i]] for i in wanted]
+        self._check_files(selected)
+        return [LeRobotEpisode(self, by_index[i], options) for i in wanted]
 
     # ---- metadata -------------------------------------------------------------------------------------
 
@@ -174,17 +204,21 @@ class LeRobotFolder:
                                             tuple(row.get("tasks") or ()), data, videos))
         return entries
 
-    def _check_files(self) -> None:
-        """Data files whose columns match info.json, and every declared camera's video, present and long enough."""
-        for data_file in dict.fromkeys(e.data_file for e in self.entries):
+    def _check_files(self, entries: Sequence[EpisodeEntry]) -> None:
+        """The episodes' data files, with columns matching info.json, and each camera's video, present and long
+        enough (each file once per process)."""
+        for data_file in dict.fromkeys(e.data_file for e in entries if e.index not in self._checked):
             self._check_columns(self.root / data_file)
-        for entry in self.entries:
+        for entry in entries:
+            if entry.index in self._checked:
+                continue
             for key, (file, start, end) in entry.videos.items():
                 path = self.root / file
                 if not path.is_file():
                     raise DataError(
                         f"{path} does not exist: {self.root / L.INFO} declares camera `{key}` but its video for episode "
-                        f"{entry.index} is missing; download the dataset's videos again, or drop the feature"
+                        f"{entry.index} is missing; download the dataset's videos again, or select the episodes you have "
+                        "with data.episodes (or the source's `episodes`)"
                     )
                 if end is not None and (end - start) * self.fps < entry.length - 0.5:
                     raise DataError(
@@ -192,6 +226,7 @@ class LeRobotFolder:
                         f"but has {entry.length} steps at {self.fps:g} fps ({entry.length / self.fps:.3f} s); the video is "
                         "shorter than its episode, re-encode it or drop the episode"
                     )
+            self._checked.add(entry.index)
 
     def _check_columns(self, path: Path) -> None:
         """Every declared non-video feature is a column of `path`, with the declared number of entries."""
@@ -266,8 +301,10 @@ class LeRobotFolder:
 
     def _read_signals(self, entry: EpisodeEntry) -> dict[str, np.ndarray]:
         path = self.root / entry.data_file
-        wanted = [L.STATE, L.ACTION, L.VELOCITY, L.TIMESTAMP, L.FRAME_INDEX, L.EPISODE_INDEX, L.TASK_INDEX]
-        columns = [c for c in wanted if c in self.features]
+        state, action = self.signal_keys["state"], self.signal_keys["action"]
+        wanted = [state, action, L.VELOCITY if state == L.STATE else None, L.TIMESTAMP, L.FRAME_INDEX,
+                  L.EPISODE_INDEX, L.TASK_INDEX]
+        columns = [c for c in dict.fromkeys(wanted) if c is not None and c in self.features]
         filters = [(L.EPISODE_INDEX, "=", entry.index)] if L.EPISODE_INDEX in self.features else None
         table = self._read_table(path, columns=columns, filters=filters)
         if table.num_rows != entry.length:
@@ -277,7 +314,7 @@ class LeRobotFolder:
             order = np.argsort(np.asarray(table.column(L.FRAME_INDEX).to_numpy(zero_copy_only=False)), kind="stable")
             table = table.take(order)
         out = {name: _vectors(path, table, key, L.vector_size(self.features[key]))
-               for name, key in (("state", L.STATE), ("action", L.ACTION), ("velocity", L.VELOCITY)) if key in columns}
+               for name, key in (("state", state), ("action", action), ("velocity", L.VELOCITY)) if key in columns}
         if L.TIMESTAMP in columns:
             out["timestamp"] = _vectors(path, table, L.TIMESTAMP, 1)[:, 0].astype(np.float64)
         else:
@@ -329,8 +366,8 @@ class LeRobotEpisode(EpisodeRef):
 
     camera_prefix = L.IMAGE_PREFIX
 
-    def __init__(self, folder: LeRobotFolder, position: int, cameras: CameraMap | None = None) -> None:
-        super().__init__(cameras)
+    def __init__(self, folder: LeRobotFolder, position: int, options: SourceOptions | None = None) -> None:
+        super().__init__(options)
         self.folder, self.position = folder, position
 
     @property
@@ -350,16 +387,21 @@ class LeRobotEpisode(EpisodeRef):
         return {
             "num_steps": entry.length, "cameras": folder.camera_keys, "image_shapes": shapes,
             "instruction": folder.task(entry), "fps": folder.fps, "fps_from_file": True, "embodiment": None,
+            "sim": None, **{f"{name}_dim": None if key is None else L.vector_size(folder.features[key])
+                            for name, key in folder.signal_keys.items()},
         }
+
+    def data_embodiment(self, default: str | EmbodimentSpec | None) -> EmbodimentSpec:
+        """The source's embodiment when it names one, else the robot the dataset's info.json describes."""
+        return get_embodiment(default) if default is not None else self.folder.embodiment
 
     def read_views(self, keys: Sequence[str], order: Any) -> dict[str, np.ndarray]:
         steps = np.arange(self.entry.length)[order]
         return {key: self.folder.frames(self.entry, key, steps) for key in keys}
 
-    def read_signals(self, order: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    def read_signals(self, order: Any) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
         signals = self.folder.signals(self.entry)
-        velocity = signals.get("velocity")
-        return signals["state"][order], signals["action"][order], None if velocity is None else velocity[order]
+        return tuple(None if signals.get(k) is None else signals[k][order] for k in ("state", "action", "velocity"))
 
     def fingerprint(self) -> str:
         return self.folder.fingerprint(self.entry)
