@@ -13,11 +13,16 @@ With `--ways formats` the same episodes are read from two formats instead, both 
 files, and a LeRobot v3.0 folder converted from them with `vidar convert` (AV1, LeRobot's defaults:
 several episodes per parquet and per mp4, frames decoded by timestamp).
 
+With `--ways embodiments` a mixture of three robots is read per clip next to ALOHA alone: the same number
+of episodes split in three, ALOHA (three 480x640 cameras, 14 actions), a 6-dim single arm (`front` and
+`wrist` cameras at 480x640) and a 26-dim humanoid (one 480x640 `cam_high`), the latter two recorded with
+their specs in the files, each aggregated into its own unified frame and prompt, sampled uniformly.
+
 Each way runs in a fresh process of its own (so no way inherits another's heap into its forked workers),
 over the same shuffled clips. Memory is sampled every 50 ms over the main process and its workers: the
 sum of RSS (shared pages counted once per process) and the sum of PSS (shared pages split between them).
 
-Run: python bench/bench_loader.py [--episodes 50 --steps 50 --batches 60 --root DIR] [--ways formats]
+Run: python bench/bench_loader.py [--episodes 50 --steps 50 --batches 60 --root DIR] [--ways formats|embodiments]
 """
 
 from __future__ import annotations
@@ -90,6 +95,34 @@ def write_data(root: Path, episodes: int, steps: int, fps: float = STORED_FPS) -
     return paths
 
 
+def robot_specs() -> dict:
+    """The mixture's two other robots, as specs read from data would be."""
+    from vidar.embodiment import CameraSpec, EmbodimentSpec
+
+    arm = EmbodimentSpec("lerobot:so101_follower", "so101 follower", (
+        CameraSpec("front", "a fixed front camera", False), CameraSpec("wrist", "a movable wrist camera", True)),
+        tuple(f"joint_{i}" for i in range(5)) + ("gripper",), control_hz=30.0, source="bench")
+    humanoid = EmbodimentSpec("lerobot:unitree_g1", "unitree g1", (CameraSpec("cam_high", "a fixed high camera", False),),
+                              tuple(f"joint_{i}" for i in range(26)), control_hz=30.0, source="bench")
+    return {"so101": arm, "g1": humanoid}
+
+
+def write_robot_data(root: Path, spec, episodes: int, steps: int, fps: float) -> None:
+    """Full-size episodes of another robot in `root` (made once), its spec recorded in each file."""
+    from vidar.data.episode import Episode
+    from vidar.data.hdf5 import read_episode_meta, write_episode
+
+    root.mkdir(parents=True, exist_ok=True)
+    for i in range(episodes):
+        path = root / f"episode_{i:04d}.hdf5"
+        if path.exists() and read_episode_meta(path)["num_steps"] == steps:
+            continue
+        views = {cam: frames(100 + i, c, steps) for c, cam in enumerate(spec.camera_names)}
+        action = np.random.default_rng(i).normal(size=(steps, spec.action_dim)).astype(np.float32)
+        write_episode(path, Episode(views=views, qpos=action, action=action, instruction="do the task", fps=fps,
+                                    embodiment=spec.name, spec=spec))
+
+
 def lerobot_copy(root: Path) -> Path:
     """The episodes of `root` as a LeRobot v3.0 dataset beside it (converted once with vidar convert, then reused)."""
     from vidar.data.convert import convert
@@ -142,9 +175,18 @@ def run_way(args: argparse.Namespace) -> dict:
     from vidar.data.clips import ClipDataset
     from vidar.data.formats import open_episodes
 
-    episodes = open_episodes(args.root)[: args.episodes]
-    dataset = ClipDataset(episodes, args.num_frames, args.clip_fps, AGG_H, AGG_W, samples_per_episode=4,
-                          episode_cache_mb=args.cache_mb)
+    if args.mixture:
+        from torch.utils.data import ConcatDataset
+
+        share = args.episodes // 3
+        folders = [Path(args.root), *(Path(args.root).parent / f"{Path(args.root).name}_{name}" for name in robot_specs())]
+        dataset = ConcatDataset([
+            ClipDataset(open_episodes(folder)[:share], args.num_frames, args.clip_fps, AGG_H, AGG_W, samples_per_episode=4,
+                        episode_cache_mb=args.cache_mb, signals=False) for folder in folders])
+    else:
+        episodes = open_episodes(args.root)[: args.episodes]
+        dataset = ClipDataset(episodes, args.num_frames, args.clip_fps, AGG_H, AGG_W, samples_per_episode=4,
+                              episode_cache_mb=args.cache_mb)
     sampler = MemorySampler()
     sampler.start()
     time.sleep(0.2)
@@ -182,13 +224,15 @@ def main() -> None:
     parser.add_argument("--num-frames", type=int, default=8, help="frames per clip")
     parser.add_argument("--clip-fps", type=float, default=10.0, help="clip rate")
     parser.add_argument("--stored-fps", type=float, default=STORED_FPS, help="rate the episodes are stored at")
-    parser.add_argument("--ways", choices=["cache", "formats"], default="cache",
-                        help="cache: per-clip reads vs cached episodes (HDF5); formats: ACT HDF5 vs LeRobot v3.0")
+    parser.add_argument("--ways", choices=["cache", "formats", "embodiments"], default="cache",
+                        help="cache: per-clip reads vs cached episodes (HDF5); formats: ACT HDF5 vs LeRobot v3.0; "
+                             "embodiments: ALOHA alone vs a mixture of three robots")
     parser.add_argument("--lru-mb", type=float, default=512, help="budget of the bounded-cache way (MB per worker)")
     parser.add_argument("--root", help="folder for the episodes (kept; default: a temporary one, deleted)")
     parser.add_argument("--keep", action="store_true", help="keep a temporary --root")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--cache-mb", type=float, default=0.0, help=argparse.SUPPRESS)
+    parser.add_argument("--mixture", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         print(json.dumps(run_way(args)))
@@ -206,7 +250,15 @@ def main() -> None:
               f"disk; {episode_mb:.0f} MB per aggregated {AGG_W}x{AGG_H} episode; {args.workers} workers, "
               f"{args.batches} batches of {args.batch_size} clips of {args.num_frames} frames at {args.clip_fps:g} fps "
               f"from {args.stored_fps:g} Hz, shuffled", flush=True)
-        if args.ways == "formats":
+        mixture = set()
+        if args.ways == "embodiments":
+            for name, spec in robot_specs().items():
+                write_robot_data(root.parent / f"{root.name}_{name}", spec, args.episodes // 3, args.steps,
+                                 args.stored_fps)
+            ways = [("ALOHA alone, frames per clip", 0.0, root),
+                    (f"3 robots ({args.episodes // 3} episodes each), frames per clip", 0.0, root)]
+            mixture = {ways[1][0]}
+        elif args.ways == "formats":
             ways = [("ACT HDF5 (gzip), frames per clip", 0.0, root), ("LeRobot v3.0 (AV1), frames per clip", 0.0,
                                                                       lerobot_copy(root))]
         else:
@@ -217,7 +269,8 @@ def main() -> None:
             command = [sys.executable, __file__, "--child", "--root", str(folder), "--episodes", str(args.episodes),
                        "--batches", str(args.batches), "--batch-size", str(args.batch_size),
                        "--workers", str(args.workers), "--num-frames", str(args.num_frames),
-                       "--clip-fps", str(args.clip_fps), "--cache-mb", str(cache_mb)]
+                       "--clip-fps", str(args.clip_fps), "--cache-mb", str(cache_mb),
+                       *(["--mixture"] if name in mixture else [])]
             start, load = time.perf_counter(), os.getloadavg()[0]
             done = subprocess.run(command, capture_output=True, text=True, check=True)
             result = json.loads(done.stdout.strip().splitlines()[-1])
@@ -237,8 +290,8 @@ def main() -> None:
                   f"{r['load'][0]:.1f} -> {r['load'][1]:.1f} |")
     finally:
         if temporary and not args.keep:
-            shutil.rmtree(root, ignore_errors=True)
-            shutil.rmtree(root.parent / f"{root.name}_lerobot", ignore_errors=True)
+            for folder in (root, *(root.parent / f"{root.name}_{name}" for name in ("lerobot", *robot_specs()))):
+                shutil.rmtree(folder, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -9,10 +9,8 @@ host: 127.0.0.1               # 0.0.0.0 serves other machines, and then an API k
 port: 8000                    # 0 = any free port (the URL is printed)
 api_key_env: VIDAR_API_KEY    # the environment variable holding the API key (required off loopback, checked
                               # whenever set); the key itself never enters a config, a log or a reply
-cameras:                      # the client's camera names -> the embodiment's views (null ignores one)
-  cam_high: top
-  cam_left_wrist: left_wrist
-  cam_right_wrist: right_wrist
+cameras: null                 # {client camera name: policy view} (null ignores one); null: the client embodiment's
+                              # cameras in order (for aloha openpi's cam_high, cam_left_wrist, cam_right_wrist)
 require_all_cameras: true     # a request missing one of the cameras above is an error (false: that view is black)
 camera_height: null           # resize every camera frame to this size first; null = as sent (the vidar policy
 camera_width: null            # resizes into its own unified frame; a real ALOHA's 480x640 is fine)
@@ -20,7 +18,8 @@ prompt: null                  # the instruction of a request without `prompt`; n
 task: transfer_cube           # the episode a client starts without sending `episode` (openpi-client): task,
 seed: 0                       # scene seed and split the policy's reset() is told
 split: clean
-embodiment: aloha
+embodiment: null              # the client's robot: null = the policy's own (a run's embodiment.json); aloha_real =
+                              # openpi's real-ALOHA runtime (grippers converted, see docs/embodiments.md)
 max_batch: 1                  # concurrent requests acted on in one call (one batched sampling call for policy=vidar)
 max_clients: 64               # more connections are closed with "try again later"
 max_message_mb: 16            # a larger request gets an error reply; beyond 4x the connection is closed

@@ -27,14 +27,31 @@ ALOHA_NAMES = [f"{side}_{joint}" for side in ("left", "right")
 TASKS = ["pick the cube", "insert the peg"]
 
 
-def state_of(episode: int, t: int) -> np.ndarray:
-    """observation.state of step t of an episode: float32 [14]."""
-    return (episode * 100 + t + np.arange(14) / 100).astype(np.float32)
+def state_of(episode: int, t: int, dim: int = 14) -> np.ndarray:
+    """observation.state of step t of an episode: float32 [dim]."""
+    return (episode * 100 + t + np.arange(dim) / 100).astype(np.float32)
 
 
-def action_of(episode: int, t: int) -> np.ndarray:
+def action_of(episode: int, t: int, dim: int = 14) -> np.ndarray:
     """action of step t: the state + 0.5."""
-    return state_of(episode, t) + np.float32(0.5)
+    return state_of(episode, t, dim) + np.float32(0.5)
+
+
+class Robot:
+    """What a fixture dataset's robot looks like: signal size and names (flat, {"motors": ...} or nested
+    [[...]]), the keys of state and action (None: not stored), and info.json's robot_type."""
+
+    def __init__(self, dim: int = 14, names: list[str] | None = None, form: str = "flat", robot_type: str = "aloha",
+                 state_key: str | None = "observation.state", action_key: str | None = "action") -> None:
+        self.dim, self.robot_type = dim, robot_type
+        self.names = names or (ALOHA_NAMES if dim == 14 else [f"joint_{i}" for i in range(dim)])
+        self.form, self.state_key, self.action_key = form, state_key, action_key
+
+    def feature_names(self) -> Any:
+        return {"flat": self.names, "motors": {"motors": self.names}, "nested": [self.names]}[self.form]
+
+
+ALOHA = Robot()
 
 
 def frame_of(episode: int, t: int, camera: int, height: int, width: int) -> np.ndarray:
@@ -49,12 +66,10 @@ def _vector_type(plain_lists: bool, size: int) -> pa.DataType:
 
 
 def _features(cameras: dict[str, tuple[int, int]], fps: int, motors: bool, video_key: str, next_done: bool,
-              codec: str) -> dict[str, Any]:
-    names = {"motors": ALOHA_NAMES} if motors else ALOHA_NAMES
-    features: dict[str, Any] = {
-        "observation.state": {"dtype": "float32", "shape": [14], "names": names},
-        "action": {"dtype": "float32", "shape": [14], "names": names},
-    }
+              codec: str, robot: Robot = ALOHA) -> dict[str, Any]:
+    names = {"motors": robot.names} if motors else robot.feature_names()
+    features: dict[str, Any] = {key: {"dtype": "float32", "shape": [robot.dim], "names": names}
+                                for key in (robot.state_key, robot.action_key) if key is not None}
     for key, (h, w) in cameras.items():
         features[key] = {"dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"],
                          video_key: {"video.fps": float(fps), "video.height": h, "video.width": w,
@@ -68,13 +83,14 @@ def _features(cameras: dict[str, tuple[int, int]], fps: int, motors: bool, video
     return features
 
 
-def _rows(episodes: list[tuple[int, int, int]], plain_lists: bool, next_done: bool, fps: int) -> pa.Table:
+def _rows(episodes: list[tuple[int, int, int]], plain_lists: bool, next_done: bool, fps: int,
+          robot: Robot = ALOHA) -> pa.Table:
     """Data rows of (episode, length, first global index) triples."""
     state, action, ts, frame, ep, index, task, done = [], [], [], [], [], [], [], []
     for e, length, first in episodes:
         for t in range(length):
-            state.append(state_of(e, t).tolist())
-            action.append(action_of(e, t).tolist())
+            state.append(state_of(e, t, robot.dim).tolist())
+            action.append(action_of(e, t, robot.dim).tolist())
             ts.append(t / fps)
             frame.append(t)
             ep.append(e)
@@ -82,8 +98,8 @@ def _rows(episodes: list[tuple[int, int, int]], plain_lists: bool, next_done: bo
             task.append(task_of(e))
             done.append(t == length - 1)
     columns = {
-        "observation.state": pa.array(state, _vector_type(plain_lists, 14)),
-        "action": pa.array(action, _vector_type(plain_lists, 14)),
+        **({robot.state_key: pa.array(state, _vector_type(plain_lists, robot.dim))} if robot.state_key else {}),
+        **({robot.action_key: pa.array(action, _vector_type(plain_lists, robot.dim))} if robot.action_key else {}),
         "timestamp": pa.array(ts, pa.float32()), "frame_index": pa.array(frame, pa.int64()),
         "episode_index": pa.array(ep, pa.int64()), "index": pa.array(index, pa.int64()),
         "task_index": pa.array(task, pa.int64()),
@@ -159,7 +175,7 @@ def write_v2(root: Path, lengths: list[int], cameras: dict[str, tuple[int, int]]
 def write_v3(root: Path, lengths: list[int], cameras: dict[str, tuple[int, int]] | None = None, fps: int = 50,
              episodes_per_file: int = 100, chunks_size: int = 1000, task_index_name: str | None = "task",
              motors: bool = False, next_done: bool = False, plain_lists: bool = False,
-             codec: str = "libsvtav1") -> Path:
+             codec: str = "libsvtav1", robot: Robot = ALOHA, version: str = "v3.0") -> Path:
     """A v3.0 dataset: `episodes_per_file` episodes share each data parquet and each camera's mp4,
     `chunks_size` files per chunk folder; tasks.parquet indexed by `task` (or an unnamed index)."""
     cameras = cameras or {"observation.images.cam_high": (48, 64), "observation.images.cam_left_wrist": (32, 32),
@@ -172,8 +188,8 @@ def write_v3(root: Path, lengths: list[int], cameras: dict[str, tuple[int, int]]
         path = root / f"data/chunk-{chunk:03d}/file-{file:03d}.parquet"
         path.parent.mkdir(parents=True, exist_ok=True)
         starts = np.cumsum([0] + [lengths[e] for e in group])[:-1] + first
-        pq.write_table(_rows([(e, lengths[e], int(s)) for e, s in zip(group, starts)], plain_lists, next_done, fps),
-                       path, row_group_size=max(lengths))
+        pq.write_table(_rows([(e, lengths[e], int(s)) for e, s in zip(group, starts)], plain_lists, next_done, fps,
+                             robot), path, row_group_size=max(lengths))
         videos = {key: _Video(root / f"videos/{key}/chunk-{chunk:03d}/file-{file:03d}.mp4", fps, h, w, codec)
                   for key, (h, w) in cameras.items()}
         for e, start in zip(group, starts):
@@ -186,7 +202,7 @@ def write_v3(root: Path, lengths: list[int], cameras: dict[str, tuple[int, int]]
                 row |= {f"videos/{key}/chunk_index": chunk, f"videos/{key}/file_index": file,
                         f"videos/{key}/from_timestamp": begin, f"videos/{key}/to_timestamp": videos[key].frames / fps}
             row |= {"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
-                    "stats/action/mean": action_of(e, 0).tolist()}
+                    "stats/action/mean": action_of(e, 0, robot.dim).tolist()}
             episode_rows.append(row)
         for video in videos.values():
             video.close()
@@ -199,13 +215,13 @@ def write_v3(root: Path, lengths: list[int], cameras: dict[str, tuple[int, int]]
             pq.write_table(pa.Table.from_pylist(rows), meta / f"file-{i:03d}.parquet")
     _write_tasks(root / "meta/tasks.parquet", task_index_name)
     info = {
-        "codebase_version": "v3.0", "robot_type": "aloha", "total_episodes": len(lengths),
+        "codebase_version": version, "robot_type": robot.robot_type, "total_episodes": len(lengths),
         "total_frames": sum(lengths), "total_tasks": len(TASKS), "chunks_size": chunks_size,
         "data_files_size_in_mb": 100, "video_files_size_in_mb": 200, "fps": fps,
         "splits": {"train": f"0:{len(lengths)}"},
         "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
         "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
-        "features": _features(cameras, fps, motors, "info", next_done, codec),
+        "features": _features(cameras, fps, motors, "info", next_done, codec, robot),
     }
     (root / "meta/info.json").write_text(json.dumps(info, indent=4))
     return root

@@ -63,11 +63,13 @@ def test_hdf5_round_trip(tmp_path, compress):
     assert [p.name for p in tmp_path.iterdir()] == ["ep.hdf5"]
 
 
-def test_write_without_qvel_stores_zeros_and_rejects_bad_episode(tmp_path):
+def test_write_without_qvel_stores_zeros_for_act_but_reads_none_and_rejects_bad_episode(tmp_path):
     ep = make_episode()
     ep.qvel = None
     path = write_episode(tmp_path / "a.hdf5", ep)
-    np.testing.assert_array_equal(read_episode(path).qvel, np.zeros((6, 14), np.float32))
+    with h5py.File(path) as f:  # ACT's loader reads /observations/qvel beside qpos
+        np.testing.assert_array_equal(f["/observations/qvel"][:], np.zeros((6, 14), np.float32))
+    assert read_episode(path).qvel is None  # zeros are a stand-in, not recorded velocities
     bad = make_episode()
     bad.qpos = bad.qpos.astype(np.float64)
     with pytest.raises(DataError, match="qpos"):

@@ -30,6 +30,22 @@ def test_installed_plugin_is_listed_with_its_distribution(run_cli, plugin_site):
     assert result.returncode == 0, result.stderr
     rows = {line.split()[1]: line for line in result.stdout.splitlines()[1:]}
     assert "vidar-example-plugin" in rows["conv3d"] and "vidar-example-plugin" in rows["sharpness"]
+    assert rows["so101"].split()[0] == "embodiment" and "vidar-example-plugin" in rows["so101"]
+    assert rows["aloha_real"].split()[0] == "embodiment" and "vidar " in rows["aloha_real"]
+
+
+def test_a_plugin_robot_is_found_by_name_and_reads_a_dataset_as_itself(plugin_site, tmp_path):
+    import lerobot_fixtures as F
+
+    root = F.write_v3(tmp_path / "ds", [6], {"observation.images.front": (24, 32), "observation.images.wrist": (24, 32)},
+                      fps=30, robot=F.Robot(6, robot_type="so101_follower"))
+    code = ("import sys; from vidar.data.formats import open_episodes; from vidar.embodiment import get_embodiment; "
+            "spec = get_embodiment('so101'); ep = open_episodes(sys.argv[1], embodiment='so101')[0]; "
+            "print(spec.source, spec.control_hz, ep.embodiment().name, ep.read().action.shape, ep.read().present)")
+    result = subprocess.run([sys.executable, "-c", code, str(root)], capture_output=True, text=True, timeout=120,
+                            env={**os.environ, **with_plugin(plugin_site)})
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.split() == ["vidar-example-plugin", "30.0", "so101", "(6,", "6)", "('front',", "'wrist')"]
 
 
 def test_plugin_backbone_trains_one_step_with_its_own_yaml(run_cli, plugin_site, tmp_path):

@@ -57,8 +57,8 @@ class EmbodimentSpec:
     """A robot: names (registry name, prompt text), cameras (first = top view), state and action layouts.
 
     `action_low` / `action_high` are the joint limits where known (empty when not); grippers are the
-    action entries whose name contains `gripper` unless `gripper_indices` is given; `gripper_range` is
-    the span of a gripper's values (the IDM's gripper tolerance scales with it).
+    action entries whose name contains `gripper` unless `grippers` (indices) is given; `gripper_range` is
+    the span of a gripper's values (the IDM's gripper tolerance, 0.6 of it, scales with it).
     """
 
     name: str
@@ -71,6 +71,8 @@ class EmbodimentSpec:
     control_hz: float = 50.0
     grippers: tuple[int, ...] | None = None
     gripper_range: float = 1.0
+    joint_tolerance: float = JOINT_TOLERANCE
+    """The IDM criterion's largest joint error, in the joints' units (0.06 rad in the paper; e.g. 3.4 in degrees)."""
     source: str = "builtin"
     """Where the spec comes from: builtin, a plugin's distribution, or the dataset it was read from."""
 
@@ -112,7 +114,7 @@ class EmbodimentSpec:
     @property
     def tolerances(self) -> np.ndarray:
         """Per action entry, the largest error the IDM criterion accepts (joints 0.06, grippers 0.6 x range)."""
-        tol = np.full(self.action_dim, JOINT_TOLERANCE)
+        tol = np.full(self.action_dim, float(self.joint_tolerance))
         tol[list(self.gripper_indices)] = GRIPPER_TOLERANCE * float(self.gripper_range)
         return tol
 

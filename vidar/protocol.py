@@ -51,8 +51,8 @@ def check_chunk(chunk: Any, action_dim: int, source: str = "policy") -> np.ndarr
     if array.ndim == 1 and array.shape[0] == action_dim:
         array = array[None]
     if array.ndim != 2 or array.shape[1] != action_dim:
-        raise DataError(f"{source}.act() must return actions [n, {action_dim}] (its embodiment's action size), "
-                        f"got shape {array.shape}")
+        raise DataError(f"{source}.act() must return actions [n, {action_dim}], got shape {array.shape} "
+                        f"({action_dim} is its embodiment's action size)")
     if not np.isfinite(array).all():
         raise DataError(f"{source}.act() returned NaN or inf actions (rows "
                         f"{json.dumps(np.nonzero(~np.isfinite(array).all(1))[0][:5].tolist())})")

@@ -122,7 +122,7 @@ def load_idm(run: str | Path, device: str | torch.device | None = "auto") -> tup
         raise ConfigError(f"{folder / WEIGHTS} does not exist; train the IDM first: python -m vidar train "
                           f"target=idm hydra.run.dir={run}")
     spec = run_embodiment(run, cfg)
-    model = builders.build_idm(cfg.idm)
+    model = builders.build_idm(cfg.idm, spec)
     if model.action_dim != spec.action_dim:
         raise ConfigError(f"the IDM of {run} predicts {model.action_dim} actions but the run's embodiment "
                           f"{spec.name!r} has {spec.action_dim}; its {EMBODIMENT_RECORD} and config.yaml disagree")

@@ -43,11 +43,11 @@ def generate(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     d = train_cfg.data
     source = conditioning_episode(cfg.episode, d)
     episode = source.read(instruction=cfg.instruction or d.get("instruction"), frames=[0])
-    spec = get_embodiment(episode.embodiment)
+    spec = episode.spec or get_embodiment(episode.embodiment)
     first = aggregate({name: view[:1] for name, view in episode.views.items()}, spec, d.height, d.width)
     first = torch.from_numpy(first).permute(0, 3, 1, 2).float() / 127.5 - 1
     instruction = cfg.instruction or episode.instruction
-    prompt = build_prompt(spec, instruction)
+    prompt = build_prompt(spec, instruction, episode.present)
     seeds = [cfg.seed + k for k in range(cfg.samples)]
     pipeline = module.pipeline(steps=cfg.steps, guidance_scale=cfg.guidance_scale, shift=cfg.shift,
                                sampler=cfg.get("sampler"), max_batch=cfg.get("max_batch"))

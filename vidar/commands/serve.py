@@ -20,7 +20,7 @@ def serve(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     """Build `cfg.policy` and serve it until Ctrl-C (or `max_requests` replies); returns the server's counters."""
     from vidar.embodiment import get_embodiment
     from vidar.errors import ConfigError
-    from vidar.policies import EpisodeContext, build_policy
+    from vidar.policies import EpisodeContext, build_policy, embodiment_of
     from vidar.serve.messages import RequestReader
     from vidar.serve.server import PolicyServer, require_api_key
 
@@ -29,13 +29,16 @@ def serve(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     size = (cfg.camera_height, cfg.camera_width)
     if (size[0] is None) != (size[1] is None):
         raise ConfigError("set both camera_height and camera_width, or neither")
-    reader = RequestReader(
-        get_embodiment(str(cfg.embodiment)), cameras=dict(cfg.cameras), camera_size=None if size[0] is None else size,
-        prompt=cfg.get("prompt"), default_episode=EpisodeContext(str(cfg.task), int(cfg.seed), str(cfg.split)),
-        require_all_cameras=cfg.get("require_all_cameras", True),
-    )
+    client = get_embodiment(str(cfg.embodiment)) if cfg.get("embodiment") else None  # unknown names fail early
     name = str(cfg.policy.get("name", "policy"))
     policy = build_policy(cfg.policy)
+    cameras = cfg.get("cameras")
+    reader = RequestReader(
+        embodiment_of(policy), cameras=None if cameras is None else dict(cameras),
+        camera_size=None if size[0] is None else size, prompt=cfg.get("prompt"),
+        default_episode=EpisodeContext(str(cfg.task), int(cfg.seed), str(cfg.split)),
+        require_all_cameras=cfg.get("require_all_cameras", True), client=client,
+    )
     server = PolicyServer(
         policy, reader, host=str(cfg.host), port=int(cfg.port), api_key=api_key, max_batch=int(cfg.max_batch),
         max_message_bytes=int(float(cfg.max_message_mb) * 2**20), max_clients=int(cfg.max_clients),

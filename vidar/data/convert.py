@@ -1,8 +1,11 @@
 """Converting episodes between ACT's HDF5 layout and LeRobot's dataset format, both ways.
 
 HDF5 -> LeRobot v3.0: cameras keep their names (`top` -> `observation.images.top`), qpos / qvel / action
-become `observation.state` / `observation.velocity` / `action`, the instruction the task, the file's fps
-the dataset's. LeRobot (v2.0 / v2.1 / v3.0) -> HDF5: the reverse, one `episode_<index>.hdf5` per episode.
+become `observation.state` / `observation.velocity` (only when recorded) / `action`, the instruction the
+task, the file's fps the dataset's, the embodiment's robot and joint names `robot_type` and `names`.
+LeRobot (v2.0 / v2.1 / v3.0) -> HDF5: the reverse, one `episode_<index>.hdf5` per episode under the
+dataset's own index, the embodiment recorded with its robot and joint names, `sim` false (a LeRobot
+dataset records no simulator flag, and ACT's loader treats the two differently).
 Frames travel in parts of `part_steps` steps, so full-size episodes never sit in memory whole. The
 output is built in a temporary folder beside `out` and renamed into place when complete: a failed or
 interrupted conversion leaves nothing behind, and an existing folder is never written into.
@@ -20,8 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from vidar.atomic import plain_dir_mode
-from vidar.embodiment import get_embodiment
+from vidar.atomic import plain_dir_mode, write_json
 from vidar.data.episode import Episode
 from vidar.data.formats import EpisodeRef, detect_format, open_episodes
 from vidar.errors import ConfigError, DataError
@@ -36,7 +38,7 @@ def convert(
     out: str | Path,
     to: str | None = None,
     instruction: str | None = None,
-    embodiment: str = "aloha",
+    embodiment: str | None = None,
     fps: float | None = None,
     codec: str = "libsvtav1",
     crf: int | None = 30,
@@ -60,6 +62,8 @@ def convert(
     if part_steps < 1:
         raise ConfigError(f"part_steps must be >= 1, got {part_steps}")
     episodes = open_episodes(src, source, embodiment=embodiment)
+    if not episodes:
+        raise DataError(f"{src} holds no episodes to convert")
     out.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.partial-"))
     try:
@@ -94,18 +98,25 @@ def _instruction(episode: EpisodeRef, fallback: str | None) -> str:
     return text
 
 
-def _to_lerobot(episodes: list[EpisodeRef], work: Path, instruction: str | None, embodiment: str,
+def _to_lerobot(episodes: list[EpisodeRef], work: Path, instruction: str | None, embodiment: str | None,
                 fps: float | None, part_steps: int, **settings: Any) -> int:
+    """HDF5 episodes -> a LeRobot v3.0 dataset: the robot type and joint names of the episodes' embodiment,
+    velocities only when the files record them, and `meta/source_episodes.json` mapping each new episode
+    index to its source file (LeRobot numbers episodes 0..N-1)."""
     from vidar.data.lerobot.layout import IMAGE_PREFIX
     from vidar.data.lerobot.writer import LeRobotWriter
 
     first = episodes[0].meta()
     shapes = {key: tuple(shape[1:3]) for key, shape in first["image_shapes"].items()}
     rate = first["fps"] if first["fps_from_file"] or fps is None else float(fps)
-    spec = get_embodiment(first["embodiment"] or embodiment)
+    spec = episodes[0].embodiment(embodiment)
+    if first.get("action_dim") is None:
+        raise DataError(f"{episodes[0].label}: stores no actions; a LeRobot dataset needs `action` per step")
+    velocity = episodes[0].read_signals(slice(0, 1))[2] is not None
     writer = LeRobotWriter(work, rate, {IMAGE_PREFIX + key: shape for key, shape in shapes.items()},
-                           list(spec.action_names), robot_type=spec.robot, **settings)
-    steps = 0
+                           list(spec.action_names), robot_type=spec.robot.replace(" ", "_"), velocity=velocity,
+                           state_names=None if spec.state_names is None else list(spec.state_names), **settings)
+    steps, sources = 0, []
     for episode in episodes:
         meta = episode.meta()
         own = {key: tuple(shape[1:3]) for key, shape in meta["image_shapes"].items()}
@@ -115,36 +126,54 @@ def _to_lerobot(episodes: list[EpisodeRef], work: Path, instruction: str | None,
         qpos, action, qvel = episode.read_signals(slice(None))
         parts = ({IMAGE_PREFIX + key: frames for key, frames in views.items()}
                  for _, views in _parts(episode, list(shapes), part_steps))
-        writer.add_episode(_instruction(episode, instruction), qpos, action, qvel, parts)
+        try:
+            index = writer.add_episode(_instruction(episode, instruction), qpos, action, qvel if velocity else None,
+                                       parts)
+        except DataError as e:
+            raise DataError(f"{episode.label}: {e}") from None
+        sources.append({"episode_index": index, "source": episode.label})
         steps += meta["num_steps"]
         log.info("converted %s (%d steps)", episode.label, meta["num_steps"])
     writer.finish()
+    write_json(work / SOURCE_EPISODES, {"episodes": sources})
     return steps
 
 
-def _to_hdf5(episodes: list[EpisodeRef], work: Path, instruction: str | None, embodiment: str, part_steps: int) -> int:
+SOURCE_EPISODES = "meta/source_episodes.json"
+"""Which source file each episode of a converted LeRobot dataset came from."""
+
+
+def _to_hdf5(episodes: list[EpisodeRef], work: Path, instruction: str | None, embodiment: str | None,
+             part_steps: int) -> int:
+    """LeRobot episodes -> one `episode_<index>.hdf5` each, named by the dataset's own episode index, with the
+    embodiment (robot, joint names, cameras) and `sim` of the source (real data is not marked simulated)."""
     from vidar.data.hdf5 import write_episode_parts
-    from vidar.data.lerobot import LeRobotEpisode
 
     steps = 0
     for position, episode in enumerate(episodes):
-        index = episode.entry.index if isinstance(episode, LeRobotEpisode) else position
+        index = getattr(getattr(episode, "entry", None), "index", position)
         text = _instruction(episode, instruction)
-        write_episode_parts(work / f"episode_{index}.hdf5", _episode_parts(episode, text, embodiment, part_steps))
+        try:
+            write_episode_parts(work / f"episode_{index}.hdf5", _episode_parts(episode, text, embodiment, part_steps),
+                                label=episode.label)
+        except DataError as e:
+            raise DataError(f"{episode.label}: {str(e).split(': ', 1)[-1]}") from None
         steps += episode.meta()["num_steps"]
         log.info("converted %s (%d steps)", episode.label, episode.meta()["num_steps"])
     return steps
 
 
-def _episode_parts(episode: EpisodeRef, text: str, embodiment: str, part_steps: int) -> Iterator[Episode]:
+def _episode_parts(episode: EpisodeRef, text: str, embodiment: str | None, part_steps: int) -> Iterator[Episode]:
     """The episode as consecutive Episodes of `part_steps` steps, cameras named without LeRobot's prefix."""
     from vidar.data.lerobot.layout import IMAGE_PREFIX
 
     meta = episode.meta()
+    spec = episode.embodiment(embodiment)
     qpos, action, qvel = episode.read_signals(slice(None))
     for rows, views in _parts(episode, list(meta["cameras"]), part_steps):
         yield Episode(
             views={key.removeprefix(IMAGE_PREFIX): frames for key, frames in views.items()},
-            qpos=qpos[rows], action=action[rows], instruction=text, embodiment=embodiment, fps=meta["fps"],
-            qvel=None if qvel is None else qvel[rows],
+            qpos=None if qpos is None else qpos[rows], action=None if action is None else action[rows],
+            instruction=text, embodiment=spec.name, fps=meta["fps"],
+            qvel=None if qvel is None else qvel[rows], sim=bool(meta.get("sim")), spec=spec,
         )

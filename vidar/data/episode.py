@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -27,6 +28,8 @@ class Episode:
     present: tuple[str, ...] | None = None
     sim: bool = True
     """Whether a simulator recorded it (ACT's HDF5 `sim` attribute; real data is not)."""
+    spec: Any = None
+    """The EmbodimentSpec of an embodiment read from data (not registered), kept when the episode is written."""
 
     @property
     def num_steps(self) -> int:
@@ -44,7 +47,7 @@ class Episode:
             _check_signal(source, "qpos", self.qpos, t)
             if self.qvel is not None:
                 _check_signal(source, "qvel", self.qvel, t, self.qpos.shape[1])
-        spec = _registered(self.embodiment)
+        spec = self.spec if self.spec is not None else _registered(self.embodiment)
         for field, value, wanted in (("action", self.action, spec and spec.action_dim),
                                      ("qpos", self.qpos, spec and spec.state_dim)):
             if value is not None and wanted and value.shape[1] != wanted:

@@ -177,6 +177,8 @@ class EpisodeRef(ABC):
             fps=meta["fps"] if fps is None or meta["fps_from_file"] else float(fps),
             qvel=qvel,
             present=tuple(view for view in spec.camera_names if view in found),
+            sim=bool(meta.get("sim")),
+            spec=spec,
         )
         return episode.validate(self.label)
 

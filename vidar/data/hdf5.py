@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import json
 import logging
 import re
 from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -16,7 +17,7 @@ import numpy as np
 from vidar.atomic import atomic_path
 from vidar.data.episode import Episode
 from vidar.data.formats import EpisodeRef, SourceOptions
-from vidar.embodiment import get_embodiment
+from vidar.embodiment import get_embodiment, spec_from_dict
 from vidar.errors import DataError
 
 log = logging.getLogger(__name__)
@@ -33,7 +34,8 @@ def write_episode(path: str | Path, episode: Episode, compress: bool = True) -> 
     return write_episode_parts(path, [episode], compress)
 
 
-def write_episode_parts(path: str | Path, parts: Iterable[Episode], compress: bool = True) -> Path:
+def write_episode_parts(path: str | Path, parts: Iterable[Episode], compress: bool = True,
+                        label: str | None = None) -> Path:
     """Write an episode given as consecutive parts (Episodes of some steps each), atomically.
 
     A long full-size episode (e.g. converted from a LeRobot video) is written part by part and never
@@ -45,7 +47,7 @@ def write_episode_parts(path: str | Path, parts: Iterable[Episode], compress: bo
         with h5py.File(tmp, "w") as f:
             steps = 0
             for part in parts:
-                part.validate(str(path))
+                part.validate(label or str(path))
                 if steps == 0:
                     _create_layout(f, part, compress)
                 _append(path, f, part, steps)
@@ -60,7 +62,10 @@ def _create_layout(f: h5py.File, first: Episode, compress: bool) -> None:
     f.attrs["sim"] = bool(first.sim)
     f.attrs["instruction"] = first.instruction
     f.attrs["embodiment"] = first.embodiment
+    if first.spec is not None and ":" in first.embodiment:  # read from data, not registered: keep the whole spec
+        f.attrs["embodiment_spec"] = json.dumps(first.spec.to_dict())
     f.attrs["fps"] = float(first.fps)
+    f.attrs["qvel_recorded"] = first.qvel is not None  # zeros stand in for ACT's loader otherwise
     images = f.create_group(IMAGES)
     for name, view in first.views.items():
         images.create_dataset(
@@ -151,7 +156,9 @@ class Hdf5Episode(EpisodeRef):
 
     def read_signals(self, order: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         with _reading(self.path) as f:
-            return tuple(_read(f, field, order) if field in f else None for field in (QPOS, ACTION, QVEL))
+            recorded = {QPOS: True, ACTION: True, QVEL: _attr(f, "qvel_recorded") is not False}
+            return tuple(_read(f, field, order) if field in f and recorded[field] else None
+                         for field in (QPOS, ACTION, QVEL))
 
     def fingerprint(self) -> str:
         stat = self.path.stat()
@@ -236,7 +243,13 @@ def _meta(path: Path, f: h5py.File) -> dict[str, Any]:
             )
     fps = _attr(f, "fps")
     embodiment = _attr(f, "embodiment")
-    if embodiment:
+    spec = None
+    if _attr(f, "embodiment_spec"):
+        try:
+            spec = spec_from_dict(json.loads(_attr(f, "embodiment_spec")))
+        except (ValueError, DataError) as e:
+            raise DataError(f"{path}: attribute `embodiment_spec` is not an embodiment record ({e})") from None
+    elif embodiment:
         try:
             get_embodiment(embodiment)
         except DataError as e:
@@ -248,7 +261,7 @@ def _meta(path: Path, f: h5py.File) -> dict[str, Any]:
         "instruction": _attr(f, "instruction"),
         "fps": float(fps) if fps is not None else ACT_FPS,
         "fps_from_file": fps is not None,
-        "embodiment": embodiment or None,
+        "embodiment": spec or embodiment or None,
         "sim": _attr(f, "sim"),
         "state_dim": int(f[QPOS].shape[1]) if QPOS in f else None,
         "action_dim": int(f[ACTION].shape[1]) if ACTION in f else None,

@@ -18,14 +18,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from omegaconf import DictConfig
 
+from vidar.embodiment import ALOHA
 from vidar.errors import ConfigError, VidarError
-from vidar.policies.base import ACTION_DIM, EpisodeContext, Policy
+from vidar.policies.base import Policy
+from vidar.protocol import EpisodeContext, Observation
 from vidar.serve import wire
 
 if TYPE_CHECKING:
     from websockets.sync.client import ClientConnection
-
-    from vidar.sim.env import Observation
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +37,12 @@ class RemoteError(VidarError):
 
 
 class RemotePolicy:
-    """Sends each observation to a policy server and returns the action chunk it replies with."""
+    """Sends each observation to a policy server and returns the action chunk it replies with.
+
+    It stands for the simulator's robot (`embodiment`: ALOHA), so the server must serve ALOHA actions.
+    """
+
+    embodiment = ALOHA
 
     def __init__(
         self,
@@ -87,8 +92,9 @@ class RemotePolicy:
         reply = self.infer(message)
         self._new_episode = False
         actions = np.asarray(reply.get("actions"))
-        if actions.ndim != 2 or actions.shape[1] != ACTION_DIM:
-            raise RemoteError(f"{self.url} replied with actions of shape {list(actions.shape)}, not [n, {ACTION_DIM}]")
+        if actions.ndim != 2 or actions.shape[1] != self.embodiment.action_dim:
+            raise RemoteError(f"{self.url} replied with actions of shape {list(actions.shape)}, not "
+                              f"[n, {self.embodiment.action_dim}]")
         self.chunks.append({"chunk": len(self.chunks), "round_trip_ms": round((time.perf_counter() - start) * 1000, 3),
                             **{k: v for k, v in reply.items() if k not in ("actions", "request_id")}})
         return actions
@@ -124,8 +130,10 @@ class RemotePolicy:
             self._connection = None
             raise RemoteError(f"cannot reach a policy server at {self.url} ({type(exc).__name__}: {exc}); start one "
                               "with `python -m vidar serve` and check policy.url") from None
-        if not isinstance(metadata, dict) or metadata.get("action_dim", ACTION_DIM) != ACTION_DIM:
-            raise RemoteError(f"{self.url} is not an ALOHA policy server (metadata {metadata!r:.200})")
+        dim = self.embodiment.action_dim
+        if not isinstance(metadata, dict) or metadata.get("action_dim", dim) != dim:
+            raise RemoteError(f"{self.url} does not serve {self.embodiment.name!r} actions ({dim} per step); its "
+                              f"metadata: {metadata!r:.200}")
         self.metadata = metadata
         self._new_episode = True  # a new connection is a new episode stream on the server
         return metadata

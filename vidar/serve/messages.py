@@ -1,11 +1,13 @@
 """What a request to `vidar serve` holds, in openpi's ALOHA convention, and how it becomes a vidar observation.
 
 A request is a msgpack map:
-- `images`: {camera name: uint8 [H, W, 3] or [3, H, W]}; names are mapped to the embodiment's cameras
-  by `serve.cameras` (openpi's `cam_high`, `cam_left_wrist`, `cam_right_wrist` by default); cameras the
-  map does not name are ignored; frames of any size are resized to `serve.camera_height x camera_width`
-  when those are set (the policy's own aggregation resizes them otherwise);
-- `state`: [14] joint positions (ALOHA layout), finite;
+- `images`: {camera name: uint8 [H, W, 3] or [3, H, W]}; names are mapped to the policy embodiment's
+  cameras by `serve.cameras`, by default the client embodiment's camera names (and aliases) in order
+  (openpi's `cam_high`, `cam_left_wrist`, `cam_right_wrist` for ALOHA); cameras the map does not name
+  are ignored; frames of any size are resized to `serve.camera_height x camera_width` when those are set
+  (the policy's own aggregation resizes them otherwise);
+- `state`: [state_dim] joint positions of the client's embodiment (14 for ALOHA), finite, converted to the
+  policy's space by the client embodiment (`state_to_model`; identity unless it is another robot's convention);
 - `prompt`: the instruction (optional when `serve.prompt` gives a default);
 - optional `episode`: {task, seed, split, instruction} or `reset: true`, which start a new episode (the
   policy's `reset`) before acting; openpi-client sends neither, so its connection is one episode that
@@ -17,20 +19,27 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from vidar.embodiment import EmbodimentSpec
 from vidar.data.observation import resize
+from vidar.embodiment import SIMULATOR, EmbodimentSpec
 from vidar.errors import VidarError
-from vidar.policies.base import ACTION_DIM, EpisodeContext
-
-if TYPE_CHECKING:
-    from vidar.sim.env import Observation
+from vidar.protocol import EpisodeContext, Observation
 
 OPENPI_CAMERAS = {"cam_high": "top", "cam_left_wrist": "left_wrist", "cam_right_wrist": "right_wrist"}
 EPISODE_KEYS = ("task", "seed", "split", "instruction")
+
+
+def default_cameras(client: EmbodimentSpec, spec: EmbodimentSpec) -> dict[Any, str]:
+    """{wire names: policy view}: the client's i-th camera (its name and aliases; openpi's names for the
+    simulator's ALOHA) feeds the policy's i-th view."""
+    out: dict[Any, str] = {}
+    for i, (cam, view) in enumerate(zip(client.cameras, spec.cameras)):
+        openpi = [w for w, v in OPENPI_CAMERAS.items() if v == cam.name] if client.name == SIMULATOR else []
+        out[tuple(dict.fromkeys([*openpi, cam.name, *cam.aliases]))] = view.name
+    return out
 
 
 class BadRequest(VidarError):
@@ -58,11 +67,22 @@ class RequestReader:
         prompt: str | None = None,
         default_episode: EpisodeContext | None = None,
         require_all_cameras: bool = True,
+        client: EmbodimentSpec | None = None,
     ) -> None:
-        cameras = dict(OPENPI_CAMERAS if cameras is None else cameras)
-        self.cameras = {str(wire): spec.camera(str(name)).name for wire, name in cameras.items() if name}
-        if not self.cameras:
+        self.spec, self.client = spec, client or spec
+        if self.client.state_dim and spec.state_dim and self.client.state_dim != spec.state_dim \
+                and self.client.model_space is None:
+            raise BadRequest(f"serve.embodiment {self.client.name!r} sends {self.client.state_dim} state entries but "
+                             f"the policy's embodiment {spec.name!r} has {spec.state_dim}; serve a run of that robot")
+        views = {}  # view -> accepted wire names, preferred first
+        for wire, name in (default_cameras(self.client, spec) if cameras is None else dict(cameras)).items():
+            if name:
+                views.setdefault(spec.camera(str(name)).name, []).extend([str(wire)] if isinstance(wire, str) else wire)
+        self.views = {view: tuple(dict.fromkeys(names)) for view, names in views.items()}
+        if not self.views:
             raise BadRequest("serve.cameras maps no camera; name at least one, e.g. {cam_high: top}")
+        self.cameras = {names[0]: view for view, names in self.views.items()}
+        """The camera names clients are told to send ({wire name: policy view})."""
         self.camera_size = None if camera_size is None else (int(camera_size[0]), int(camera_size[1]))
         self.prompt = prompt or None
         self.default_episode = default_episode or EpisodeContext("", 0)
@@ -82,6 +102,7 @@ class RequestReader:
         if not isinstance(instruction, str) or not instruction.strip():
             raise BadRequest(f"`prompt` must be a non-empty string, got {instruction!r:.80}")
         episode = self.episode(message)
+        state = np.asarray(self.client.state_to_model(state), dtype=np.float32)
         observation = Observation(qpos=state, qvel=np.zeros_like(state), images=images)
         return Request(observation, instruction, episode, message.get("request_id"))
 
@@ -93,13 +114,14 @@ class RequestReader:
         if not isinstance(images, Mapping) or not images:
             raise BadRequest(f"`images` must be a non-empty map of camera name to uint8 image, got {images!r:.80}")
         out = {}
-        for wire, name in self.cameras.items():
-            if wire not in images:
+        for view, names in self.views.items():
+            wire = next((name for name in names if name in images), None)
+            if wire is None:
                 if self.require_all_cameras:
-                    raise BadRequest(f"`images` has no camera `{wire}`; the server expects "
+                    raise BadRequest(f"`images` has no camera `{names[0]}`; the server expects "
                                      f"{', '.join(self.cameras)} (serve.cameras maps names to the robot's views)")
                 continue
-            out[name] = self.image(wire, images[wire])
+            out[view] = self.image(wire, images[wire])
         return out
 
     def image(self, wire: str, image: Any) -> np.ndarray:
@@ -123,20 +145,20 @@ class RequestReader:
             image = resize(image, *self.camera_size)
         return image
 
-    @staticmethod
-    def state(state: Any) -> np.ndarray:
-        """The joint positions as float32 [14]."""
+    def state(self, state: Any) -> np.ndarray:
+        """The joint positions as float32 [state_dim] of the client's embodiment."""
+        dim, name = self.client.state_dim, self.client.name
         if state is None:
-            raise BadRequest(f"missing key `state` (joint positions, float [{ACTION_DIM}])")
+            raise BadRequest(f"missing key `state` (joint positions, float [{dim}])")
         try:
             array = np.asarray(state) if isinstance(state, (list, tuple, np.ndarray)) else None
         except ValueError:  # ragged nested lists
             array = None
         if array is None or array.dtype.kind not in "iuf":
-            raise BadRequest(f"`state` must be a numeric array [{ACTION_DIM}], got "
+            raise BadRequest(f"`state` must be a numeric array [{dim}], got "
                              f"{type(state).__name__}{'' if array is None else ' of ' + str(array.dtype)}")
-        if array.shape != (ACTION_DIM,):
-            raise BadRequest(f"`state` must have shape [{ACTION_DIM}] (ALOHA joint positions), got {list(array.shape)}")
+        if array.shape != (dim,):
+            raise BadRequest(f"`state` must have shape [{dim}] ({name}'s joint positions), got {list(array.shape)}")
         if not np.isfinite(array).all():
             raise BadRequest(f"`state` holds NaN or inf at index {int(np.flatnonzero(~np.isfinite(array))[0])}")
         return array.astype(np.float32)

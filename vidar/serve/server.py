@@ -2,7 +2,7 @@
 
 On connect the server sends its metadata (action dimension, chunk length, control rate, cameras); then
 every binary message is a request (`vidar.serve.messages`) and the reply is the msgpack map
-`{"actions": [n, 14], "chosen", "score", "scores", "server_timing": {..._ms}, "request_id"}`. A bad
+`{"actions": [n, action_dim], "chosen", "score", "scores", "server_timing": {..._ms}, "request_id"}`. A bad
 message gets a text frame naming the problem (openpi-client raises it as a RuntimeError) and the
 connection stays open. Each connection is one episode stream with its own copy of the policy
 (`policies.base.fork`, sharing the models). One worker thread runs the policy: requests wait in one
@@ -34,13 +34,13 @@ from websockets.asyncio.server import Response, ServerConnection, serve
 from websockets.frames import CloseCode
 
 from vidar.errors import ConfigError, VidarError
-from vidar.policies.base import ACTION_DIM, Policy, act_batch, check_chunk, fork
+from vidar.policies.base import Policy, act_batch, embodiment_of, fork
+from vidar.protocol import CONTROL_HZ, check_chunk
 from vidar.serve import wire
 from vidar.serve.messages import BadRequest, Request, RequestReader
 
 log = logging.getLogger(__name__)
 
-CONTROL_HZ = 50
 HARD_LIMIT_FACTOR = 4  # messages beyond this many times max_message_bytes close the connection (websockets' max_size)
 
 
@@ -104,6 +104,11 @@ class PolicyServer:
         if int(max_batch) < 1 or int(max_clients) < 1 or int(max_message_bytes) < 1024:
             raise ConfigError("serve.max_batch and serve.max_clients must be positive and serve.max_message_mb at "
                               f"least 0.001, got {max_batch}, {max_clients}, {max_message_bytes / 2**20:.4f}")
+        spec, client = embodiment_of(policy), reader.client
+        if client.action_dim != spec.action_dim:
+            raise ConfigError(f"serve.embodiment {client.name!r} takes {client.action_dim} actions but policy "
+                              f"{policy_name} emits {spec.action_dim} ({spec.name!r}); serve a run of that robot, or "
+                              "set serve.embodiment to the policy's")
         wire.hide_credentials()
         self.policy, self.reader = policy, reader
         self.host, self.port = host, int(port)
@@ -129,9 +134,11 @@ class PolicyServer:
 
         steps = getattr(self.policy, "chunk_steps", None)
         size = self.reader.camera_size or getattr(self.policy, "camera_size", None)
+        client = self.reader.client
         return {
-            "server": "vidar", "version": __version__, "policy": self.policy_name,
-            "action_dim": ACTION_DIM, "state_dim": ACTION_DIM, "action_horizon": steps, "control_hz": CONTROL_HZ,
+            "server": "vidar", "version": __version__, "policy": self.policy_name, "embodiment": client.name,
+            "action_dim": client.action_dim, "state_dim": client.state_dim, "action_horizon": steps,
+            "control_hz": client.control_hz or CONTROL_HZ, "action_names": list(client.action_names),
             "cameras": list(self.reader.cameras), "image_size": None if size is None else [int(n) for n in size],
             "image_format": "uint8 [H, W, 3] or [3, H, W]", "prompt_required": self.reader.prompt is None,
             "max_message_bytes": self.max_message_bytes, "max_batch": self.max_batch,
@@ -295,7 +302,9 @@ class PolicyServer:
                 self._start_episode(job)
             chunks = act_batch([job.session.policy for job in batch], [job.request.observation for job in batch],
                                [job.request.instruction for job in batch])
-            chunks = [check_chunk(chunk, self.policy_name) for chunk in chunks]
+            dim = embodiment_of(self.policy).action_dim
+            chunks = [self.reader.client.actions_from_model(check_chunk(chunk, dim, self.policy_name))
+                      for chunk in chunks]
         except Exception as error:
             if len(batch) > 1:  # find whose request fails; the others are still answered
                 return [reply for job in batch for reply in self._act([job])]

@@ -102,6 +102,7 @@ class LeRobotWriter:
         chunks_size: int = L.V3_CHUNKS_SIZE,
         data_files_size_in_mb: float = L.V3_DATA_FILE_MB,
         video_files_size_in_mb: float = L.V3_VIDEO_FILE_MB,
+        state_names: list[str] | None = None,
     ) -> None:
         import pyarrow as pa
 
@@ -114,6 +115,9 @@ class LeRobotWriter:
         if chunks_size < 1 or data_files_size_in_mb <= 0 or video_files_size_in_mb <= 0:
             raise DataError("chunks_size and the file size limits must be positive")
         self.fps, self.cameras, self.names = float(fps), dict(cameras), list(action_names)
+        self.state_names = list(action_names if state_names is None else state_names)
+        self.signal_names = {L.STATE: self.state_names, L.ACTION: self.names,
+                             **({L.VELOCITY: self.state_names} if velocity else {})}
         self.robot_type, self.velocity = robot_type, velocity
         self.codec, self.crf, self.gop = codec, crf, gop
         self.chunks_size = chunks_size
@@ -140,7 +144,7 @@ class LeRobotWriter:
 
     def _schema(self) -> Any:
         pa = self.pa
-        fields = [(key, self._vector(len(self.names))) for key in self._numeric_keys()]
+        fields = [(key, self._vector(len(self.signal_names[key]))) for key in self._numeric_keys()]
         fields += [(L.TIMESTAMP, pa.float32()), (L.FRAME_INDEX, pa.int64()), (L.EPISODE_INDEX, pa.int64()),
                    (L.INDEX, pa.int64()), (L.TASK_INDEX, pa.int64())]
         return pa.schema(fields)
@@ -155,9 +159,12 @@ class LeRobotWriter:
     ) -> int:
         """Append one episode: its signals [T, D] and its frames as consecutive parts {camera: uint8 [n,H,W,3]}."""
         length, dim = action.shape
-        if dim != len(self.names) or qpos.shape != action.shape:
-            raise DataError(f"an episode's qpos / action have shapes {qpos.shape} / {action.shape}; "
-                            f"this dataset stores {len(self.names)} entries per step")
+        if dim != len(self.names) or qpos.shape != (length, len(self.state_names)):
+            raise DataError(f"an episode's qpos / action have shapes {qpos.shape} / {action.shape}; this dataset "
+                            f"stores {len(self.state_names)} / {len(self.names)} entries per step")
+        if self.velocity and qvel is None:
+            raise DataError("this dataset stores observation.velocity but an episode has none; write it with "
+                            "velocity=False, or record the velocities")
         index = len(self.episodes)
         task_index = self.tasks.setdefault(task, len(self.tasks))
         row: dict[str, Any] = {"episode_index": index, "tasks": [task], "length": length}
@@ -183,8 +190,7 @@ class LeRobotWriter:
             (chunk, file), begin = self._video_at[key], starts[key]
             row |= {f"videos/{key}/chunk_index": chunk, f"videos/{key}/file_index": file,
                     f"videos/{key}/from_timestamp": begin, f"videos/{key}/to_timestamp": begin + length / self.fps}
-        signals = {L.STATE: qpos, L.ACTION: action, **({L.VELOCITY: qvel if qvel is not None else np.zeros_like(qpos)}
-                                                       if self.velocity else {})}
+        signals = {L.STATE: qpos, L.ACTION: action, **({L.VELOCITY: qvel} if self.velocity else {})}
         row |= self._write_rows(index, task_index, signals, length)
         for key, values in signals.items():
             stats = _Stats(quantiles=True)
@@ -224,9 +230,8 @@ class LeRobotWriter:
             path = self.root / L.V3_DATA_PATH.format(chunk_index=chunk, file_index=file)
             path.parent.mkdir(parents=True, exist_ok=True)
             self._data, self._data_bytes = pq.ParquetWriter(path, self._schema()), 0
-        dim = len(self.names)
         steps = np.arange(length)
-        columns = [pa.FixedSizeListArray.from_arrays(pa.array(v.astype(np.float32).reshape(-1)), dim)
+        columns = [pa.FixedSizeListArray.from_arrays(pa.array(v.astype(np.float32).reshape(-1)), v.shape[1])
                    for v in signals.values()]
         columns += [pa.array((steps / self.fps).astype(np.float32)), pa.array(steps, pa.int64()),
                     pa.array(np.full(length, index), pa.int64()), pa.array(self.frames_total + steps, pa.int64()),
@@ -271,8 +276,8 @@ class LeRobotWriter:
         return self.root
 
     def _info(self) -> dict[str, Any]:
-        features: dict[str, Any] = {key: {"dtype": "float32", "shape": [len(self.names)], "names": self.names}
-                                    for key in self._numeric_keys()}
+        features: dict[str, Any] = {key: {"dtype": "float32", "shape": [len(self.signal_names[key])],
+                                          "names": self.signal_names[key]} for key in self._numeric_keys()}
         for key, (h, w) in self.cameras.items():
             features[key] = {"dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"],
                              "info": self.video_info.get(key, {})}
