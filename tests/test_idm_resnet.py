@@ -123,7 +123,12 @@ def test_unknown_depth_is_a_config_error() -> None:
         ResNetIDM(depth=19)
 
 
-def test_builds_from_the_shipped_hydra_params() -> None:
-    params = OmegaConf.to_container(OmegaConf.load(CONF).params)
-    model = ResNetIDM(**params)
-    assert model.action_dim == params["action_dim"] and model.normalizer.action_dim == params["action_dim"]
+def test_builds_from_the_shipped_hydra_params_with_the_target_embodiments_action_size() -> None:
+    from vidar import builders
+
+    node = OmegaConf.load(CONF)
+    assert node.params.action_dim is None  # the target's, filled in by `train` (or for an embodiment)
+    with pytest.raises(ConfigError, match="action_dim must be a positive integer, got None"):
+        ResNetIDM(**OmegaConf.to_container(node.params))
+    model = builders.build_idm(node, "aloha")
+    assert model.action_dim == 14 and model.normalizer.action_dim == 14

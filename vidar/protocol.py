@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from vidar.embodiment import ALOHA, EmbodimentSpec
 from vidar.errors import DataError
 
 CONTROL_HZ = 50.0
@@ -38,6 +39,12 @@ class EpisodeContext:
     seed: int
     split: str = "clean"
     instruction: str = ""
+
+
+def embodiment_of(policy: Any) -> EmbodimentSpec:
+    """The embodiment whose actions a policy emits: its `embodiment` attribute, else the simulator's ALOHA."""
+    spec = getattr(policy, "embodiment", None)
+    return spec if isinstance(spec, EmbodimentSpec) else ALOHA
 
 
 def check_chunk(chunk: Any, action_dim: int, source: str = "policy") -> np.ndarray:

@@ -42,8 +42,7 @@ def stage_sources(name: str, stage: DictConfig, data: DictConfig) -> list[dict[s
             f"stage {name} trains on data.mixture, which is empty; list datasets in data.mixture "
             "or leave the stage out: stage=[finetune]"
         )
-    sources = [prepare_source(s, data) for s in mixture]
-    return sources
+    return [prepare_source(s, data) for s in mixture]
 
 
 def video_datamodule(sources: list[dict[str, Any]], cfg: DictConfig) -> VideoDataModule:

@@ -69,6 +69,7 @@ class EpisodeRef(ABC):
             self.options = SourceOptions(cameras=options)
         self._meta: dict[str, Any] | None = None
         self._spec: EmbodimentSpec | None = None
+        self._spec_key: str | None = None
         self._camera_map: dict[str, tuple[str, ...]] | None = None
 
     @property
@@ -113,15 +114,17 @@ class EpisodeRef(ABC):
 
         The source's named embodiment, else `default`, else the data's own; an HDF5 file's recorded name wins.
         """
-        if self._spec is None:
+        default = None if default in (None, AUTO) else default
+        key = default if default is None or isinstance(default, str) else default.name
+        if self._spec is None or self._spec_key != key:
             try:
-                spec = self.data_embodiment(self.options.explicit or (None if default in (None, AUTO) else default))
+                spec = self.data_embodiment(self.options.explicit or default)
                 spec = spec.described(self.options.robot, camera_roles(self.options.cameras, spec))
                 self._camera_map = parse_camera_map(self.options.cameras, spec)
             except DataError as e:
                 raise DataError(f"{self.label}: {e}") from None
             self._check_dims(spec)
-            self._spec = spec
+            self._spec, self._spec_key = spec, key
         return self._spec
 
     def _check_dims(self, spec: EmbodimentSpec) -> None:

@@ -25,8 +25,9 @@ class ActionNormalizer(nn.Module):
 
     def __init__(self, action_dim: int, min_std: float = 1e-2) -> None:
         super().__init__()
-        if action_dim < 1:
-            raise ConfigError(f"action_dim must be a positive integer, got {action_dim}")
+        if isinstance(action_dim, bool) or not isinstance(action_dim, int) or action_dim < 1:
+            raise ConfigError(f"action_dim must be a positive integer, got {action_dim} (idm.params.action_dim: null "
+                              "takes the target embodiment's when the IDM is built for one)")
         if not min_std > 0:
             raise ConfigError(f"min_std must be positive, got {min_std}; use a small value such as 1e-2")
         self.action_dim = action_dim

@@ -36,9 +36,10 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from vidar import registry
-from vidar.embodiment import ALOHA, EmbodimentSpec
 from vidar.errors import ConfigError
-from vidar.protocol import EpisodeContext, Observation
+from vidar.protocol import EpisodeContext, Observation, embodiment_of
+
+__all__ = ["ChunkedPlan", "EpisodeContext", "Observation", "Policy", "act_batch", "build_policy", "embodiment_of", "fork"]
 
 log = logging.getLogger(__name__)
 
@@ -83,12 +84,6 @@ class ChunkedPlan:
             rows = np.concatenate([rows, np.repeat(self.plan[-1:], n - len(rows), axis=0)])
         self.cursor += n
         return rows
-
-
-def embodiment_of(policy: Policy) -> EmbodimentSpec:
-    """The embodiment whose actions a policy emits: its `embodiment` attribute, else the simulator's ALOHA."""
-    spec = getattr(policy, "embodiment", None)
-    return spec if isinstance(spec, EmbodimentSpec) else ALOHA
 
 
 def fork(policy: Policy) -> Policy:

@@ -10,16 +10,18 @@ import logging
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from tqdm.auto import tqdm
 
 from vidar.atomic import write_json
-from vidar.errors import ConfigError
 from vidar.embodiment import ALOHA, is_simulator
-from vidar.policies.base import Policy, embodiment_of
-from vidar.protocol import EpisodeContext, check_chunk
+from vidar.errors import ConfigError
+from vidar.protocol import EpisodeContext, check_chunk, embodiment_of
+
+if TYPE_CHECKING:
+    from vidar.policies.base import Policy
 
 log = logging.getLogger(__name__)
 
