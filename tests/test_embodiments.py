@@ -87,7 +87,7 @@ def test_a_spec_survives_its_record_and_the_builtins_are_registered():
     assert spec_from_dict(json.loads(json.dumps(spec.to_dict()))) == spec
     assert spec_from_dict(ALOHA_REAL.to_dict()) == ALOHA_REAL and type(spec_from_dict(ALOHA_REAL.to_dict())) is type(ALOHA_REAL)
     assert get_embodiment("aloha") is ALOHA and get_embodiment("aloha_real") is ALOHA_REAL
-    assert is_simulator(ALOHA) and is_simulator(ALOHA_REAL) and not is_simulator(spec)
+    assert is_simulator(ALOHA) and not is_simulator(ALOHA_REAL) and not is_simulator(spec)
     with pytest.raises(DataError, match="unknown embodiment 'ur5'.*aloha, aloha_real"):
         get_embodiment("ur5")
     with pytest.raises(DataError, match="6 cameras"):
@@ -293,8 +293,12 @@ def test_a_six_dim_run_is_served_and_an_openpi_client_gets_six_dim_actions(so101
             client.infer({"images": {"front": frame, "wrist": frame}, "state": np.zeros(14), "prompt": "pick"})
     assert metadata["action_dim"] == 6 and metadata["state_dim"] == 6 and metadata["cameras"] == ["front", "wrist"]
     assert reply["actions"].ndim == 2 and reply["actions"].shape[1] == 6 and np.isfinite(reply["actions"]).all()
+    with pytest.raises(ConfigError, match="converts to and from 'aloha'.*policy acts for 'lerobot:so101_follower'"):
+        RequestReader(spec, client=ALOHA_REAL)
+    with pytest.raises(ConfigError, match="sends 14 state entries but the policy's embodiment .* has 6"):
+        RequestReader(spec, client=ALOHA)
     with pytest.raises(ConfigError, match="takes 14 actions but policy vidar emits 6"):
-        PolicyServer(policy, RequestReader(spec, client=ALOHA_REAL), port=0, policy_name="vidar")
+        PolicyServer(policy, RequestReader(ALOHA), port=0, policy_name="vidar")
 
 
 def test_evaluating_another_robot_in_the_aloha_simulator_is_refused(so101_run):

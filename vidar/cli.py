@@ -27,8 +27,8 @@ USAGE = """usage: python -m vidar <command> [key=value ...] [-m|--multirun] [--h
 
 commands:
 {commands}
-  list        registered backbones, IDMs and rerankers, and where each comes from
-              (python -m vidar list [backbone|idm|reranker] [--check])
+  list        registered backbones, IDMs, rerankers, policies and embodiments, and where each
+              comes from (python -m vidar list [backbone|idm|reranker|policy|embodiment] [--check])
 
 Hydra overrides choose plugins and settings, e.g. backbone=tiny_dit idm=resnet trainer.max_steps=10;
 -m sweeps comma-separated values (idm.optim.lr=1e-3,1e-4). `python -m vidar <command> --help`

@@ -327,8 +327,7 @@ def is_simulator(spec: EmbodimentSpec | str | None) -> bool:
     """Whether episodes and policies of `spec` can run in the bundled ALOHA simulator."""
     if spec is None:
         return False
-    spec = get_embodiment(spec)
-    return spec.name == SIMULATOR or (spec.action_names == ALOHA.action_names and spec.model_space == SIMULATOR)
+    return get_embodiment(spec).name == SIMULATOR
 
 
 # --- specs read from a LeRobot dataset ------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""`python -m vidar list`: every registered backbone, IDM and reranker, and where it comes from."""
+"""`python -m vidar list`: every registered backbone, IDM, reranker, policy and embodiment, and where it comes from."""
 
 from __future__ import annotations
 

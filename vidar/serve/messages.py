@@ -25,7 +25,7 @@ import numpy as np
 
 from vidar.data.observation import resize
 from vidar.embodiment import SIMULATOR, EmbodimentSpec
-from vidar.errors import VidarError
+from vidar.errors import ConfigError, VidarError
 from vidar.protocol import EpisodeContext, Observation
 
 OPENPI_CAMERAS = {"cam_high": "top", "cam_left_wrist": "left_wrist", "cam_right_wrist": "right_wrist"}
@@ -70,10 +70,13 @@ class RequestReader:
         client: EmbodimentSpec | None = None,
     ) -> None:
         self.spec, self.client = spec, client or spec
-        if self.client.state_dim and spec.state_dim and self.client.state_dim != spec.state_dim \
-                and self.client.model_space is None:
-            raise BadRequest(f"serve.embodiment {self.client.name!r} sends {self.client.state_dim} state entries but "
-                             f"the policy's embodiment {spec.name!r} has {spec.state_dim}; serve a run of that robot")
+        if self.client.model_space is not None and self.client.model_space != spec.name:
+            raise ConfigError(f"serve.embodiment {self.client.name!r} converts to and from {self.client.model_space!r}'s "
+                              f"space, but the policy acts for {spec.name!r}; serve a run of {self.client.model_space!r} "
+                              "or leave serve.embodiment=null")
+        if self.client.model_space is None and self.client.state_dim != spec.state_dim:
+            raise ConfigError(f"serve.embodiment {self.client.name!r} sends {self.client.state_dim} state entries but "
+                              f"the policy's embodiment {spec.name!r} has {spec.state_dim}; serve a run of that robot")
         views = {}  # view -> accepted wire names, preferred first
         for wire, name in (default_cameras(self.client, spec) if cameras is None else dict(cameras)).items():
             if name:
