@@ -4,8 +4,9 @@ cache: ${oc.env:VIDAR_CACHE,'~/.cache/vidar'}
 root: ${data.cache}/synthetic/target      # target demonstrations: ACT HDF5 files or a LeRobot dataset
 format: auto                              # auto (told by the folder) | hdf5 (ACT's layout) | lerobot (a local
                                           # LeRobot dataset, codebase v2.0 / v2.1 / v3.0; `convert` writes one)
-cameras: null                             # {view: stored key or [keys]}: which camera feeds each view; null: the one
-                                          # named like the view or an alias (cam_high, observation.images.cam_high
+cameras: null                             # {view: stored key, [keys] or {key, role}}: which camera feeds each view
+                                          # (a mapped key the data lacks is an error) and its prompt text; null: the
+                                          # one named like the view or an alias (cam_high, observation.images.cam_high
                                           # or .top -> top); views nothing feeds are black. Sources inherit it
 episodes: null                            # indices of the target episodes to use; null: all
 instruction: null                         # used when an episode records none (ACT's recorder)
