@@ -23,7 +23,9 @@ embodiment: null              # the client's robot: null = the policy's own (a r
 max_batch: 1                  # concurrent requests acted on in one call (one batched sampling call for policy=vidar)
 max_clients: 64               # more connections are closed with "try again later"
 max_message_mb: 16            # a larger request gets an error reply; beyond 4x the connection is closed
-max_requests: null            # stop after this many replies (tests, benchmarks); null = serve until Ctrl-C
+max_requests: null            # stop after this many answered requests (error replies do not count; tests,
+                              # benchmarks); null = serve until Ctrl-C or SIGTERM
+idle_timeout_s: 300           # a client that sends nothing for this long is closed and its slot freed; null: never
 
 hydra:
   run:

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from openpi_client import msgpack_numpy
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
-from websockets.exceptions import ConnectionClosed
+from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
 from vidar.embodiment import get_embodiment
@@ -317,15 +317,35 @@ def test_a_wrong_or_missing_api_key_is_refused_with_a_reason_and_the_key_never_l
     key = "s3cret-key-for-the-test"
     caplog.set_level(logging.DEBUG)
     with served(EchoPolicy(), api_key=key) as (url, server):
-        for given in (None, "wrong-key"):
-            with pytest.raises(ConnectionClosed) as closed:
+        for given in (None, "wrong-key"):  # refused before the websocket upgrade: 401, no 101 first
+            with pytest.raises(InvalidStatus) as refused:
                 WebsocketClientPolicy(url, api_key=given)
-            assert "missing or wrong API key" in closed.value.rcvd.reason
+            assert refused.value.response.status_code == 401
+            assert b"missing or wrong API key" in refused.value.response.body
+        assert _status_with_headers(server.port, [("Authorization", f"Api-Key {key}")] * 2) == 401  # two: refused
         assert np.all(WebsocketClientPolicy(url, api_key=key).infer(observation(4.0))["actions"] == 4.0)
-        assert server.stats["refused"] == 2
+        assert server.stats["refused"] == 3
+        health = url.replace("ws", "http", 1) + "/healthz"
+        assert json.loads(urllib.request.urlopen(health, timeout=TIMEOUT).read()) == {"status": "ok"}  # no key: no detail
+        keyed = urllib.request.Request(health, headers={"Authorization": f"Api-Key {key}"})
+        assert json.loads(urllib.request.urlopen(keyed, timeout=TIMEOUT).read())["policy"] == "EchoPolicy"
     assert key not in caplog.text
     with pytest.raises(ConfigError, match="needs an API key"):
         PolicyServer(EchoPolicy(), reader(), host="0.0.0.0")  # refused before anything binds
+
+
+def _status_with_headers(port: int, headers: list[tuple[str, str]]) -> int:
+    """The HTTP status the server answers a plain GET / carrying `headers` (repeated names allowed) with."""
+    import http.client
+
+    connection = http.client.HTTPConnection("127.0.0.1", port, timeout=TIMEOUT)
+    connection.putrequest("GET", "/")
+    for name, value in headers:
+        connection.putheader(name, value)
+    connection.endheaders()
+    status = connection.getresponse().status
+    connection.close()
+    return status
 
 
 def _sim_observation(value: float, image: np.ndarray | None = None):
@@ -389,3 +409,108 @@ def test_serve_and_eval_policy_remote_through_the_cli(run_cli, tmp_path, cache_d
         server.kill()
     dumped = "".join(p.read_text() for p in (tmp_path / "serve").rglob("*") if p.is_file())
     assert "VIDAR_API_KEY" in dumped and key not in dumped and key not in "".join(lines) + output
+
+
+# --- a server no client can stall -------------------------------------------------------------------
+
+
+def _empty_maps(outer: int, inner: int | None = None) -> bytes:
+    """msgpack of `outer` empty maps in one array, or `outer` arrays of `inner` empty maps (1 byte per map)."""
+    if inner is None:
+        return b"\xdd" + outer.to_bytes(4, "big") + b"\x80" * outer
+    return b"\xdc" + outer.to_bytes(2, "big") + (b"\xdc" + inner.to_bytes(2, "big") + b"\x80" * inner) * outer
+
+
+def test_a_map_bomb_is_refused_at_once_while_another_client_is_served():
+    bombs = {"8 million empty maps": _empty_maps(8_000_000), "3000 x 3000 empty maps": _empty_maps(3000, 3000)}
+    with served(EchoPolicy()) as (url, server):
+        with connect(url, open_timeout=TIMEOUT, max_size=None) as ws, connect(url, open_timeout=TIMEOUT) as other:
+            ws.recv(timeout=TIMEOUT)
+            other.recv(timeout=TIMEOUT)
+            for name, bomb in bombs.items():
+                start = time.perf_counter()
+                ws.send(bomb)
+                other.send(wire.pack(observation(5.0)))
+                answered = wire.unpack(other.recv(timeout=TIMEOUT))
+                reply = ws.recv(timeout=TIMEOUT)
+                assert time.perf_counter() - start < 3.0, name
+                assert np.all(answered["actions"] == 5.0)
+                assert isinstance(reply, str) and ("maps and lists" in reply or "exceeds max_array_len" in reply), reply
+        assert server.stats["errors"] == 2
+
+
+def test_a_prompt_too_long_and_a_seed_out_of_range_are_bad_requests():
+    huge = {**observation(), "prompt": "x" * 5000}
+    with served(EchoPolicy()) as (url, _):
+        client = WebsocketClientPolicy(url)
+        with pytest.raises(RuntimeError, match="5000 characters; the server takes at most 2000"):
+            client.infer(huge)
+        with pytest.raises(RuntimeError, match="not a valid msgpack"):  # beyond msgpack's string cap: not decoded
+            client.infer({**observation(), "prompt": "x" * (2**20 + 1)})
+        with pytest.raises(RuntimeError, match=r"episode.seed` must be an integer in \[0, 2147483647\]"):
+            client.infer({**observation(), "episode": {"seed": 2**62}})
+        assert np.all(client.infer(observation(1.0))["actions"] == 1.0)
+
+
+def test_an_idle_client_is_closed_and_its_slot_freed():
+    with served(EchoPolicy(), max_clients=1, idle_timeout_s=0.5) as (url, server):
+        with connect(url, open_timeout=TIMEOUT) as idle:
+            idle.recv(timeout=TIMEOUT)
+            with pytest.raises(ConnectionClosed) as closed:
+                idle.recv(timeout=TIMEOUT)
+            assert "idle for 0.5 s" in closed.value.rcvd.reason
+        assert np.all(WebsocketClientPolicy(url).infer(observation(2.0))["actions"] == 2.0)  # the slot is free
+        assert server.stats["idle_closed"] == 1
+
+
+def test_max_requests_counts_answers_not_errors():
+    with served(EchoPolicy(), max_requests=2) as (url, server):
+        client = WebsocketClientPolicy(url)
+        with pytest.raises(RuntimeError, match="missing key `state`"):
+            client.infer({"images": observation()["images"], "prompt": "x"})
+        client.infer(observation(1.0))
+        client.infer(observation(2.0))
+        deadline = time.perf_counter() + TIMEOUT
+        while server._stop is not None and not server._stop.is_set() and time.perf_counter() < deadline:
+            time.sleep(0.05)
+        assert server.stats["answered"] == 2 and server.stats["errors"] == 1 and server._stop.is_set()
+
+
+def test_a_failing_chunk_info_fails_its_reply_only_and_timings_keep_their_names():
+    class Reporting(EchoPolicy):
+        fail = False
+
+        def chunk_info(self):
+            if Reporting.fail:
+                raise KeyError("no plan")
+            return {"timing": {"total": 0.25, "generation": 0.125}}
+
+    with served(Reporting()) as (url, _):
+        client = WebsocketClientPolicy(url)
+        timing = client.infer(observation(1.0))["server_timing"]
+        assert timing["policy_total_ms"] == 250.0 and timing["generation_ms"] == 125.0
+        assert timing["total_ms"] != 250.0  # the server's own round trip, not the policy's
+        Reporting.fail = True
+        with pytest.raises(RuntimeError, match="policy error: KeyError"):
+            client.infer(observation(2.0))
+        Reporting.fail = False
+        assert np.all(client.infer(observation(3.0))["actions"] == 3.0)  # the worker lives on
+        health = json.loads(urllib.request.urlopen(url.replace("ws", "http", 1) + "/healthz", timeout=TIMEOUT).read())
+        assert health["status"] == "ok"
+
+
+def test_sigterm_stops_the_server_as_ctrl_c_does(cache_dir, tmp_path):
+    import signal
+
+    env = {**os.environ, "VIDAR_CACHE": str(cache_dir)}
+    server = subprocess.Popen([sys.executable, "-m", "vidar", "serve", "port=0", f"hydra.run.dir={tmp_path}"],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    try:
+        for line in server.stdout:
+            if "vidar serve: policy scripted on ws://" in line:
+                break
+        server.send_signal(signal.SIGTERM)
+        output = server.communicate(timeout=60)[0]
+        assert server.returncode == 0 and "stopped after 0 replies" in output
+    finally:
+        server.kill()

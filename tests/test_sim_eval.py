@@ -201,3 +201,66 @@ def test_the_progress_bar_counts_the_stage_s_steps_across_epochs(tmp_path):
     trainer.fit(TinyModule(), DataLoader(TensorDataset(torch.randn(4, 2)), batch_size=2))  # 2 steps an epoch
     assert trainer.current_epoch == 3 and bar.train_progress_bar.n == 6 and bar.train_progress_bar.total == 6
     assert bar.train_progress_bar.desc.startswith("finetune step")
+
+
+class CrashingPolicy(ScriptedPolicy):
+    """The scripted expert, except on the seeds in `crash_on`, where act() raises (a policy's own bug)."""
+
+    crash_on: set[int] = set()
+
+    def reset(self, context: EpisodeContext) -> None:
+        super().reset(context)
+        self.seed = context.seed
+
+    def act(self, observation, instruction):
+        if self.seed in CrashingPolicy.crash_on:
+            raise RuntimeError(f"exploded on seed {self.seed}")
+        return super().act(observation, instruction)
+
+
+def crashing_policy(node):
+    """A factory for `policy.name=test_sim_eval:crashing_policy`."""
+    return CrashingPolicy(chunk=20)
+
+
+def test_an_episode_that_raises_is_recorded_the_rest_go_on_and_a_rerun_runs_only_what_is_missing(tmp_path):
+    settings = dict(task="transfer_cube", episodes=3, seed=7, max_steps=20, progress=False, policy_name="crashing",
+                    video_episodes=0, **SMALL)
+    CrashingPolicy.crash_on = {8}
+    first = evaluate_policy(CrashingPolicy(chunk=20), out_dir=tmp_path, **settings)
+    assert [r["seed"] for r in first["per_episode"]] == [7, 9] and first["episodes"] == 2
+    assert first["errors"] == [{"seed": 8, "error": "RuntimeError: exploded on seed 8"}]
+    lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 3 and json.loads((tmp_path / "results.json").read_text())["episodes"] == 2
+    CrashingPolicy.crash_on = set()
+    calls = []
+    original = ScriptedPolicy.reset
+
+    def counting(self, context):
+        calls.append(context.seed)
+        original(self, context)
+
+    ScriptedPolicy.reset = counting
+    try:
+        again = evaluate_policy(CrashingPolicy(chunk=20), out_dir=tmp_path, **settings)
+    finally:
+        ScriptedPolicy.reset = original
+    assert calls == [8]  # only the failed episode runs again
+    assert [r["seed"] for r in again["per_episode"]] == [7, 8, 9] and again["errors"] == [] and again["resumed_episodes"] == 2
+    with pytest.raises(ConfigError, match="holds episodes of another evaluation"):
+        evaluate_policy(CrashingPolicy(chunk=20), out_dir=tmp_path, **{**settings, "max_steps": 30})
+
+
+def test_eval_exits_non_zero_naming_the_failed_episodes_and_keeps_the_finished(compose_config, tmp_path):
+    from vidar.commands.evaluate import EvaluationError
+
+    cfg = compose_config("episodes=2", "seed=3", "max_steps=20", "camera_height=24", "camera_width=32",
+                         "video_episodes=0", "progress=false", "policy.name=test_sim_eval:crashing_policy",
+                         command="eval")
+    CrashingPolicy.crash_on = {4}
+    try:
+        with pytest.raises(EvaluationError, match=r"1 of 2 episodes failed \(seeds 4; first: RuntimeError"):
+            evaluate(cfg, tmp_path)
+    finally:
+        CrashingPolicy.crash_on = set()
+    assert json.loads((tmp_path / "results.json").read_text())["episodes"] == 1

@@ -199,8 +199,17 @@ class AlohaEvalCallback(L.Callback):
             with torch.no_grad():
                 results = evaluate_policy(policy, out_dir=out if writer else None, progress=False,
                                           policy_name=type(policy).__name__, **self.settings)
+        except Exception:  # noqa: BLE001 - a failed evaluation is logged; training and its checkpoints go on
+            log.exception("AlohaEvalCallback: the evaluation at step %d failed; training goes on", trainer.global_step)
+            return None
         finally:
             pl_module.train(was_training)
+        if results["errors"]:
+            log.warning("AlohaEvalCallback: %d evaluation episodes failed at step %d (first: %s); the rates are over "
+                        "the %d that finished", len(results["errors"]), trainer.global_step,
+                        results["errors"][0]["error"], results["episodes"])
+        if not results["episodes"]:
+            return None
         if not writer:
             return results
         metrics = {"eval/success_rate": results["success_rate"],

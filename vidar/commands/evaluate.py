@@ -9,10 +9,15 @@ from typing import Any
 from omegaconf import DictConfig
 
 from vidar.commands import load_triton_first
+from vidar.errors import VidarError
 
 log = logging.getLogger(__name__)
 
 load_triton_first()
+
+
+class EvaluationError(VidarError):
+    """Some episodes of an evaluation raised; the finished ones are kept."""
 
 
 def evaluate(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
@@ -31,6 +36,13 @@ def evaluate(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         progress=cfg.get("progress", True), policy_name=str(cfg.policy.get("name", "policy")),
     )
     stages = ", ".join(f"{k}: {v:.2f}" for k, v in results["stage_rates"].items())
+    kept = f", {results['resumed_episodes']} kept from an earlier run" if results["resumed_episodes"] else ""
     print(f"{results['policy']} on {cfg.task}/{cfg.split}: success rate {results['success_rate']:.2f} over "
-          f"{results['episodes']} episodes (reward stages {stages}); results in {run_dir / 'results.json'}")
+          f"{results['episodes']} episodes (reward stages {stages}{kept}); results in {run_dir / 'results.json'}")
+    if results["errors"]:
+        seeds = ", ".join(str(e["seed"]) for e in results["errors"])
+        raise EvaluationError(f"{len(results['errors'])} of {cfg.episodes} episodes failed (seeds {seeds}; first: "
+                              f"{results['errors'][0]['error']}); the {results['episodes']} that finished are in "
+                              f"{run_dir / 'results.json'}: fix the cause and rerun the same command (hydra.run.dir="
+                              f"{run_dir}) to run only the missing ones")
     return results

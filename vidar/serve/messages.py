@@ -28,6 +28,11 @@ from vidar.embodiment import SIMULATOR, EmbodimentSpec
 from vidar.errors import ConfigError, VidarError
 from vidar.protocol import EpisodeContext, Observation
 
+MAX_PROMPT_CHARS = 2000
+"""The longest instruction a request may carry (the paper's prompts are a few hundred characters)."""
+SEED_RANGE = (0, 2**31 - 1)
+"""Scene seeds a request may name (what numpy's and MuJoCo's seeding take)."""
+
 OPENPI_CAMERAS = {"cam_high": "top", "cam_left_wrist": "left_wrist", "cam_right_wrist": "right_wrist"}
 EPISODE_KEYS = ("task", "seed", "split", "instruction")
 
@@ -104,6 +109,8 @@ class RequestReader:
             raise BadRequest("missing key `prompt` (the instruction, a string); the server has no default (serve.prompt)")
         if not isinstance(instruction, str) or not instruction.strip():
             raise BadRequest(f"`prompt` must be a non-empty string, got {instruction!r:.80}")
+        if len(instruction) > MAX_PROMPT_CHARS:
+            raise BadRequest(f"`prompt` has {len(instruction)} characters; the server takes at most {MAX_PROMPT_CHARS}")
         episode = self.episode(message)
         state = np.asarray(self.client.state_to_model(state), dtype=np.float32)
         observation = Observation(qpos=state, qvel=np.zeros_like(state), images=images)
@@ -177,9 +184,13 @@ class RequestReader:
         if unknown:
             raise BadRequest(f"`episode` has unknown keys {', '.join(unknown)}; it takes {', '.join(EPISODE_KEYS)}")
         base = self.default_episode
-        try:
-            return EpisodeContext(task=str(episode.get("task", base.task)), seed=int(episode.get("seed", base.seed)),
-                                  split=str(episode.get("split", base.split)),
-                                  instruction=str(episode.get("instruction", base.instruction)))
-        except (TypeError, ValueError) as exc:
-            raise BadRequest(f"`episode.seed` must be an integer, got {episode.get('seed')!r:.40}") from exc
+        seed = episode.get("seed", base.seed)
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not SEED_RANGE[0] <= seed <= SEED_RANGE[1]:
+            raise BadRequest(f"`episode.seed` must be an integer in [{SEED_RANGE[0]}, {SEED_RANGE[1]}], "
+                             f"got {seed!r:.40}")
+        texts = {key: episode.get(key, getattr(base, key)) for key in ("task", "split", "instruction")}
+        for key, value in texts.items():
+            if not isinstance(value, str) or len(value) > MAX_PROMPT_CHARS:
+                raise BadRequest(f"`episode.{key}` must be a string of at most {MAX_PROMPT_CHARS} characters, "
+                                 f"got {value!r:.40}")
+        return EpisodeContext(seed=int(seed), **texts)

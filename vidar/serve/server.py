@@ -99,8 +99,11 @@ class PolicyServer:
         max_clients: int = 64,
         max_requests: int | None = None,
         policy_name: str = "policy",
+        idle_timeout_s: float | None = 300.0,
     ) -> None:
         require_api_key(host, api_key)
+        if idle_timeout_s is not None and not float(idle_timeout_s) > 0:
+            raise ConfigError(f"serve.idle_timeout_s must be a positive number of seconds or null, got {idle_timeout_s}")
         if int(max_batch) < 1 or int(max_clients) < 1 or int(max_message_bytes) < 1024:
             raise ConfigError("serve.max_batch and serve.max_clients must be positive and serve.max_message_mb at "
                               f"least 0.001, got {max_batch}, {max_clients}, {max_message_bytes / 2**20:.4f}")
@@ -117,14 +120,17 @@ class PolicyServer:
         self.max_message_bytes = int(max_message_bytes)
         self.max_requests = None if max_requests is None else int(max_requests)
         self.policy_name = policy_name
+        self.idle_timeout_s = None if idle_timeout_s is None else float(idle_timeout_s)
         self.stats = {"connections": 0, "refused": 0, "requests": 0, "answered": 0, "errors": 0, "batches": 0,
-                      "batched_requests": 0, "dropped": 0}
+                      "batched_requests": 0, "dropped": 0, "idle_closed": 0}
         self._numbers = itertools.count()
         self._sessions: set[int] = set()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
         self._queue: asyncio.Queue[Job] | None = None
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None
+        self._decoder: concurrent.futures.ThreadPoolExecutor | None = None
+        self._worker_task: asyncio.Task | None = None
 
     # --- what clients are told -----------------------------------------------------------------
 
@@ -144,24 +150,35 @@ class PolicyServer:
             "max_message_bytes": self.max_message_bytes, "max_batch": self.max_batch,
         }
 
-    def health(self) -> dict[str, Any]:
-        """/healthz: alive, and how busy."""
+    def health(self, detailed: bool = True) -> dict[str, Any]:
+        """/healthz: alive (`status`: ok, or `worker stopped` when the policy's worker died) and, for a caller with
+        the API key (anyone when the server has none), how busy."""
+        worker_ok = self._worker_task is None or not self._worker_task.done()
+        status = {"status": "ok" if worker_ok else "worker stopped"}
+        if not detailed:
+            return status
         queued = self._queue.qsize() if self._queue is not None else 0
-        return {"status": "ok", "policy": self.policy_name, "clients": len(self._sessions), "queued": queued,
+        return {**status, "policy": self.policy_name, "clients": len(self._sessions), "queued": queued,
                 **{k: self.stats[k] for k in ("requests", "answered", "errors")}}
 
     # --- running -------------------------------------------------------------------------------
 
     def serve_forever(self, ready: Callable[[str], None] | None = None) -> None:
-        """Serve until stopped (Ctrl-C, or `max_requests` answered)."""
-        asyncio.run(self.run(ready))
+        """Serve until stopped (Ctrl-C, SIGTERM, or `max_requests` answered)."""
+        asyncio.run(self.run(ready, signals=threading.current_thread() is threading.main_thread()))
 
-    async def run(self, ready: Callable[[str], None] | None = None) -> None:
-        """Serve in the running event loop; `ready(url)` is called once the socket listens."""
+    async def run(self, ready: Callable[[str], None] | None = None, signals: bool = False) -> None:
+        """Serve in the running event loop; `ready(url)` is called once the socket listens. With `signals`, SIGTERM
+        stops the server as Ctrl-C does (open connections are closed, the worker is stopped)."""
         self._loop = asyncio.get_running_loop()
         self._stop, self._queue = asyncio.Event(), asyncio.Queue()
         self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="vidar-policy")
-        worker = asyncio.create_task(self._worker())
+        self._decoder = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="vidar-decode")
+        if signals:
+            import signal
+
+            self._loop.add_signal_handler(signal.SIGTERM, self._stop.set)
+        worker = self._worker_task = asyncio.create_task(self._worker())
         try:
             async with serve(self._handler, self.host, self.port, compression=None,
                              max_size=self.max_message_bytes * HARD_LIMIT_FACTOR,
@@ -174,6 +191,7 @@ class PolicyServer:
         finally:
             worker.cancel()
             self._executor.shutdown(wait=False, cancel_futures=True)
+            self._decoder.shutdown(wait=False, cancel_futures=True)
 
     @property
     def url(self) -> str:
@@ -189,25 +207,29 @@ class PolicyServer:
     # --- connections ---------------------------------------------------------------------------
 
     def _process_request(self, connection: ServerConnection, request: HttpRequest) -> Response | None:
+        """/healthz, and the API key checked before the websocket upgrade (401 without it: no 101 first)."""
+        authorized = self._authorized(request.headers.get_all("Authorization"))
         if request.path.split("?")[0] == "/healthz":
-            return connection.respond(http.HTTPStatus.OK, json.dumps(self.health()) + "\n")
+            return connection.respond(http.HTTPStatus.OK, json.dumps(self.health(detailed=authorized)) + "\n")
+        if not authorized:
+            self.stats["refused"] += 1
+            log.warning("vidar serve: refused a connection from %s: missing or wrong API key", connection.remote_address)
+            return connection.respond(http.HTTPStatus.UNAUTHORIZED,
+                                      "missing or wrong API key: send one header 'Authorization: Api-Key <key>'\n")
         return None
 
-    def _authorized(self, header: str | None) -> bool:
+    def _authorized(self, headers: Sequence[str]) -> bool:
+        """Whether the request carries exactly one Authorization header with the key (always, without a key)."""
         if self._api_key is None:
             return True
-        scheme, _, given = (header or "").strip().partition(" ")
+        if len(headers) != 1:
+            return False
+        scheme, _, given = headers[0].strip().partition(" ")
         if scheme.lower() not in ("api-key", "bearer"):
             return False
         return hmac.compare_digest(given.strip().encode(), self._api_key)
 
     async def _handler(self, connection: ServerConnection) -> None:
-        if not self._authorized(connection.request.headers.get("Authorization")):
-            self.stats["refused"] += 1
-            log.warning("vidar serve: refused a connection from %s: missing or wrong API key", connection.remote_address)
-            await connection.close(CloseCode.POLICY_VIOLATION,
-                                   "missing or wrong API key: send the header 'Authorization: Api-Key <key>'")
-            return
         if len(self._sessions) >= self.max_clients:
             self.stats["refused"] += 1
             await connection.close(CloseCode.TRY_AGAIN_LATER,
@@ -219,12 +241,22 @@ class PolicyServer:
         log.info("vidar serve: client %d connected from %s", session.number, connection.remote_address)
         try:
             await connection.send(wire.pack(self.metadata()))
-            async for message in connection:
+            while True:
+                try:
+                    message = await asyncio.wait_for(connection.recv(), self.idle_timeout_s)
+                except TimeoutError:
+                    self.stats["idle_closed"] += 1
+                    log.info("vidar serve: client %d sent nothing for %g s; closing", session.number,
+                             self.idle_timeout_s)
+                    await connection.close(CloseCode.GOING_AWAY, f"idle for {self.idle_timeout_s:g} s "
+                                                                 "(serve.idle_timeout_s); reconnect to go on")
+                    break
                 reply = await self._answer(session, message, connection)
                 if reply is None:
                     break
                 await connection.send(reply)
-                self._count_answer()
+                if isinstance(reply, bytes):
+                    self._count_answer()
         except websockets.ConnectionClosed:
             pass
         finally:
@@ -244,7 +276,7 @@ class PolicyServer:
         try:
             if isinstance(message, str):
                 raise BadRequest("got a text frame; send binary msgpack (openpi_client.msgpack_numpy.packb)")
-            request = self.reader.read(wire.unpack(message, self.max_message_bytes))
+            request = await self._loop.run_in_executor(self._decoder, self._read, message)
         except VidarError as error:
             self.stats["errors"] += 1
             log.info("vidar serve: client %d: bad request: %s", session.number, error)
@@ -254,6 +286,9 @@ class PolicyServer:
             log.exception("vidar serve: client %d: unreadable request", session.number)
             return f"vidar serve: bad request: could not read it ({type(error).__name__}: {error})"
         job = Job(session, request, received, self._loop.create_future())
+        if not self._worker_task or self._worker_task.done():
+            self.stats["errors"] += 1
+            return "vidar serve: the policy's worker stopped; restart the server"
         await self._queue.put(job)
         closed = asyncio.ensure_future(connection.wait_closed())
         try:
@@ -275,7 +310,16 @@ class PolicyServer:
         session.prev_total_ms = total_ms
         if request.request_id is not None:
             reply["request_id"] = request.request_id
-        return wire.pack(reply)
+        try:
+            return wire.pack(reply)
+        except (VidarError, TypeError, ValueError) as error:  # a policy's chunk_info that cannot travel
+            self.stats["errors"] += 1
+            log.warning("vidar serve: client %d: the reply cannot be sent: %s", session.number, error)
+            return f"vidar serve: policy error: its reply cannot be sent ({type(error).__name__}: {error})"
+
+    def _read(self, message: bytes) -> Request:
+        """Decode and check one request (in a decoding thread, never on the event loop)."""
+        return self.reader.read(wire.unpack(message, self.max_message_bytes))
 
     # --- the worker ----------------------------------------------------------------------------
 
@@ -289,29 +333,51 @@ class PolicyServer:
                 continue
             self.stats["batches"] += 1
             self.stats["batched_requests"] += len(batch)
-            replies = await self._loop.run_in_executor(self._executor, self._act, batch)
+            try:
+                replies = await self._loop.run_in_executor(self._executor, self._act, batch)
+            except Exception as error:  # noqa: BLE001 - the worker must outlive any batch
+                log.exception("vidar serve: a batch of %d requests failed outside the policy", len(batch))
+                replies = [f"vidar serve: server error: {type(error).__name__}: {error}"] * len(batch)
             for job, reply in zip(batch, replies):
                 if not job.future.done():
                     job.future.set_result(reply)
 
     def _act(self, batch: Sequence[Job]) -> list[dict[str, Any] | str]:
-        """Replies for a batch (in the worker thread): reset new episodes, act together, or one by one on error."""
+        """Replies for a batch (in the worker thread): reset new episodes, act together, then each reply on its own.
+
+        A chunk that fails its check, or a reply whose `chunk_info()` fails, is an error for that request only.
+        When the policy itself raises for a batch, it cannot say whose request caused it, so each request is
+        acted on alone to find out (the others are still answered).
+        """
         start = time.perf_counter()
         try:
             for job in batch:
                 self._start_episode(job)
             chunks = act_batch([job.session.policy for job in batch], [job.request.observation for job in batch],
                                [job.request.instruction for job in batch])
-            dim = embodiment_of(self.policy).action_dim
-            chunks = [self.reader.client.actions_from_model(check_chunk(chunk, dim, self.policy_name))
-                      for chunk in chunks]
         except Exception as error:
             if len(batch) > 1:  # find whose request fails; the others are still answered
                 return [reply for job in batch for reply in self._act([job])]
-            log.exception("vidar serve: the policy failed on a request of client %d", batch[0].session.number)
-            return [f"vidar serve: policy error: {type(error).__name__}: {error}"]
+            return [self._policy_error(batch[0], error)]
         infer_ms = (time.perf_counter() - start) * 1000
-        return [self._reply(job, chunk, start, infer_ms, len(batch)) for job, chunk in zip(batch, chunks)]
+        dim = embodiment_of(self.policy).action_dim
+        replies: list[dict[str, Any] | str] = []
+        for job, chunk in zip(batch, chunks):
+            try:
+                chunk = self.reader.client.actions_from_model(check_chunk(chunk, dim, self.policy_name))
+                replies.append(self._reply(job, chunk, start, infer_ms, len(batch)))
+            except Exception as error:  # noqa: BLE001 - a bad chunk or chunk_info() fails its reply, not the worker
+                replies.append(self._policy_error(job, error))
+        return replies
+
+    def _policy_error(self, job: Job, error: Exception) -> str:
+        """The error reply for a request the policy failed on: one log line when the policy says why (a
+        VidarError), the traceback for anything else."""
+        if isinstance(error, VidarError):
+            log.warning("vidar serve: client %d: policy error: %s", job.session.number, error)
+        else:
+            log.exception("vidar serve: the policy failed on a request of client %d", job.session.number)
+        return f"vidar serve: policy error: {type(error).__name__}: {error}"
 
     def _start_episode(self, job: Job) -> None:
         session, episode = job.session, job.request.episode
@@ -326,7 +392,9 @@ class PolicyServer:
     def _reply(job: Job, chunk: np.ndarray, start: float, infer_ms: float, batch: int) -> dict[str, Any]:
         info_hook = getattr(job.session.policy, "chunk_info", None)
         info = dict(info_hook() or {}) if callable(info_hook) else {}
-        timing = {f"{k}_ms": round(float(v) * 1000, 3) for k, v in info.pop("timing", {}).items()}
+        own = {"infer", "queue", "total", "prev_total", "batch"}  # the server's: a policy's timing of the same name
+        timing = {f"{'policy_' if k in own else ''}{k}_ms": round(float(v) * 1000, 3)  # is kept as policy_<name>_ms
+                  for k, v in info.pop("timing", {}).items()}
         timing.update(infer_ms=round(infer_ms, 3), queue_ms=round((start - job.enqueued) * 1000, 3), batch=batch)
         return {"actions": chunk, **info, "server_timing": timing}
 

@@ -20,6 +20,11 @@ import numpy as np
 from vidar.errors import VidarError
 
 DTYPE_KINDS = "biuf"  # bool, int, uint, float: what observations and actions are made of
+MAX_CONTAINERS = 10_000
+"""Maps and lists one message may hold (a request has a few dozen); a message of millions of empty maps fits
+under any byte limit and would take seconds and GBs to decode."""
+MAX_STR_BYTES = 2**20
+"""The longest string one message may carry (prompts are capped far lower by the request reader)."""
 NDARRAY, NPGENERIC, DATA, DTYPE, SHAPE = b"__ndarray__", b"__npgeneric__", b"data", b"dtype", b"shape"
 
 
@@ -92,8 +97,17 @@ def unpack(message: bytes, max_bytes: int | None = None) -> Any:
     if max_bytes is not None and len(message) > max_bytes:
         raise WireError(f"message of {len(message) / 2**20:.1f} MiB is over the server's limit of "
                         f"{max_bytes / 2**20:.1f} MiB (serve.max_message_mb); send smaller images")
+    budget = [MAX_CONTAINERS]
+
+    def counted(obj: Any) -> Any:
+        budget[0] -= 1
+        if budget[0] < 0:
+            raise WireError(f"the message holds more than {MAX_CONTAINERS} maps and lists; a request needs a few dozen")
+        return obj
+
     try:
-        return msgpack.unpackb(message, object_hook=_decode, raw=False)
+        return msgpack.unpackb(message, object_hook=lambda obj: _decode(counted(obj)), list_hook=counted, raw=False,
+                               max_str_len=MAX_STR_BYTES, max_array_len=MAX_CONTAINERS, max_map_len=MAX_CONTAINERS)
     except WireError:
         raise
     except (ValueError, TypeError, msgpack.UnpackException, msgpack.StackError) as exc:

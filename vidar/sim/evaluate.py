@@ -17,7 +17,7 @@ from tqdm.auto import tqdm
 
 from vidar.atomic import write_json
 from vidar.embodiment import ALOHA, is_simulator
-from vidar.errors import ConfigError
+from vidar.errors import ConfigError, VidarError
 from vidar.protocol import EpisodeContext, check_chunk, embodiment_of
 
 if TYPE_CHECKING:
@@ -65,8 +65,13 @@ def evaluate_policy(
     three views aggregated (`video_view="all"`) or the top camera (`"top"`); when the policy has
     `imagined_frames()`, its imagined frames are placed beside the executed ones. `stop_on_success`
     ends an episode as soon as the top reward stage is reached.
+
+    With `out_dir`, each episode is appended to `out_dir/episodes.jsonl` as it ends and results.json rebuilt,
+    so a rerun of the same evaluation into the same folder runs only the episodes not finished yet. An
+    episode that raises is recorded in `errors` and the others go on; a VidarError (a bad config, a plugin
+    breaking its contract) would fail every episode alike and stops the evaluation at once.
     """
-    from vidar.sim.env import MAX_REWARD, TASKS, AlohaSim
+    from vidar.sim.env import TASKS, AlohaSim
     from vidar.video.io import write_mp4
 
     check_task_split(task, split)
@@ -87,15 +92,34 @@ def evaluate_policy(
     name = policy_name or type(policy).__name__
     env = AlohaSim(task, split=split, height=camera_height, width=camera_width, max_steps=max_steps)
     seeds = [int(seed) + k for k in range(int(episodes))]
+    settings = {"policy": name, "task": task, "split": split, "instruction": instruction, "max_steps": int(max_steps),
+                "camera": [int(camera_height), int(camera_width)], "stop_on_success": bool(stop_on_success)}
+    journal = out / EPISODES if out is not None else None
+    finished = read_journal(journal, settings) if journal is not None else {}
     start = time.perf_counter()
     rows: list[dict[str, Any]] = []
+    errors: list[dict[str, Any]] = []
+    resumed = 0
     bar = tqdm(seeds, desc=f"eval {task}/{split}", unit="ep", disable=not progress, dynamic_ncols=True)
     try:
         for k, episode_seed in enumerate(bar):
+            if episode_seed in finished:  # a rerun of the same evaluation: this episode is done
+                rows.append(finished[episode_seed])
+                resumed += 1
+                continue
             record = out is not None and k < int(video_episodes)
             context = EpisodeContext(task, episode_seed, split, instruction)
-            row = run_episode(env, policy, context, instruction, max_steps=int(max_steps), record=record,
-                              video_stride=int(video_stride), stop_on_success=stop_on_success, source=name)
+            try:
+                row = run_episode(env, policy, context, instruction, max_steps=int(max_steps), record=record,
+                                  video_stride=int(video_stride), stop_on_success=stop_on_success, source=name)
+            except VidarError:  # a bad config or a plugin breaking its contract fails every episode alike: stop
+                raise
+            except Exception as error:  # noqa: BLE001 - recorded with its error; the other episodes go on
+                log.exception("%s: episode %d (seed %d) failed", name, k, episode_seed)
+                errors.append({"seed": episode_seed, "error": f"{type(error).__name__}: {error}"})
+                if journal is not None:
+                    append_journal(journal, {"settings": settings, **errors[-1]})
+                continue
             frames, imagined, extra = row.pop("frames"), row.pop("imagined"), row.pop("extra_videos")
             if record and frames:
                 video = out / "videos" / f"episode_{k:03d}_seed{episode_seed}.mp4"
@@ -105,34 +129,92 @@ def evaluate_policy(
                     path = out / "videos" / f"episode_{k:03d}_seed{episode_seed}_{extra_name}.mp4"
                     row.setdefault("extra_videos", {})[extra_name] = str(write_mp4(path, extra_frames, extra_fps))
             rows.append(row)
-            bar.set_postfix(success=f"{sum(r['success'] for r in rows)}/{k + 1}")
+            if journal is not None:  # written as it ends: a later error or kill loses nothing finished
+                append_journal(journal, {"settings": settings, **row})
+                write_json(out / "results.json", summarise(rows, errors, seeds, settings, start, resumed))
+            bar.set_postfix(success=f"{sum(r['success'] for r in rows)}/{len(rows)}")
     finally:
         bar.close()
         env.close()
+    results = summarise(rows, errors, seeds, settings, start, resumed)
+    if out is not None:
+        write_json(out / "results.json", results)
+    return results
+
+
+EPISODES = "episodes.jsonl"
+"""One line per finished (or failed) episode of an evaluation, appended as each ends; results.json is built from it."""
+
+
+def summarise(rows: list[dict[str, Any]], errors: list[dict[str, Any]], seeds: list[int], settings: dict[str, Any],
+              start: float, resumed: int = 0) -> dict[str, Any]:
+    """results.json: success and reward-stage rates over the finished episodes, every episode, the failed ones."""
     wall = time.perf_counter() - start
     max_rewards = [r["max_reward"] for r in rows]
-    results = {
-        "policy": name,
-        "task": task,
-        "split": split,
-        "instruction": instruction,
+    from vidar.sim.env import MAX_REWARD
+
+    return {
+        "policy": settings["policy"],
+        "task": settings["task"],
+        "split": settings["split"],
+        "instruction": settings["instruction"],
         "episodes": len(rows),
         "seeds": seeds,
-        "success_rate": float(np.mean([r["success"] for r in rows])),
-        "stage_rates": {str(s): float(np.mean([m >= s for m in max_rewards])) for s in range(1, MAX_REWARD + 1)},
+        "success_rate": float(np.mean([r["success"] for r in rows])) if rows else float("nan"),
+        "stage_rates": {str(s): float(np.mean([m >= s for m in max_rewards])) if rows else float("nan")
+                        for s in range(1, MAX_REWARD + 1)},
         "max_rewards": max_rewards,
         "clipped_steps": [r["clipped_steps"] for r in rows],
         "per_episode": rows,
-        "camera_height": camera_height,
-        "camera_width": camera_width,
-        "max_steps": max_steps,
+        "errors": errors,
+        "resumed_episodes": resumed,
+        "camera_height": settings["camera"][0],
+        "camera_width": settings["camera"][1],
+        "max_steps": settings["max_steps"],
         "wall_time_s": round(wall, 3),
         "steps_per_second": round(sum(r["steps"] for r in rows) / max(wall, 1e-9), 2),
         "videos": [r["video"] for r in rows if "video" in r],
     }
-    if out is not None:
-        write_json(out / "results.json", results)
-    return results
+
+
+def read_journal(path: Path, settings: dict[str, Any]) -> dict[int, dict[str, Any]]:
+    """The finished episodes of an earlier run of the same evaluation, by seed (failed ones are tried again).
+
+    A journal of another evaluation (policy, task, split, instruction, steps, camera size) is a ConfigError:
+    its episodes are not this one's. A torn last line (a killed run) is skipped.
+    """
+    if not path.is_file():
+        return {}
+    import json
+
+    finished: dict[int, dict[str, Any]] = {}
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            log.warning("%s:%d: not a whole line (a killed run); that episode runs again", path, number)
+            continue
+        if entry.get("settings") != settings:
+            raise ConfigError(f"{path} holds episodes of another evaluation ({entry.get('settings')}), not of "
+                              f"{settings}; choose another output folder (hydra.run.dir) or remove it")
+        if "error" not in entry:
+            entry.pop("settings")
+            finished[int(entry["seed"])] = entry
+    if finished:
+        log.info("%s: %d finished episodes of an earlier run are kept", path, len(finished))
+    return finished
+
+
+def append_journal(path: Path, entry: dict[str, Any]) -> None:
+    """Add one line to the journal and make it durable before going on."""
+    import json
+    import os
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a") as f:
+        f.write(json.dumps(entry, default=str) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def env_fps() -> float:
