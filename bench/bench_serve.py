@@ -11,7 +11,11 @@
 2. Throughput of the Vidar policy with 1, 4 and 8 clients at once, without (max_batch 1) and with
    (max_batch 8) batching of concurrent requests into one sampling call.
 
-Run: python bench/bench_serve.py [--repeats 15 --requests 6 --steps 10]
+3. With `--hostile`: the round-trip latency of a client of the `scripted` policy (at 120x160) quiet, and while
+   another client sends a worst-case message again and again: 16 MB of nested empty maps (a map bomb,
+   refused), or the largest message accepted (three 1300x1300 images, 15.2 MB, decoded and checked).
+
+Run: python bench/bench_serve.py [--repeats 15 --requests 6 --steps 10] [--hostile --requests 200]
 (the server runs as `python bench/bench_serve.py --child ...`, a process of its own, as on a GPU box)
 """
 
@@ -154,6 +158,80 @@ def throughput(clients: int, max_batch: int, requests: int, steps: int) -> tuple
     return clients * requests / wall, statistics.median(latencies)
 
 
+def map_bomb() -> bytes:
+    """16 MB of msgpack: 4096 arrays of 4096 empty maps (one byte each)."""
+    return b"\xdc" + (4096).to_bytes(2, "big") + (b"\xdc" + (4096).to_bytes(2, "big") + b"\x80" * 4096) * 4096
+
+
+def largest_accepted() -> bytes:
+    """A request just under the server's 16 MiB limit: three 1300x1300 RGB images, a state and a prompt."""
+    from vidar.serve import wire
+
+    image = np.random.default_rng(0).integers(0, 255, (1300, 1300, 3), dtype=np.uint8)
+    return wire.pack({"images": {c: image for c in ("cam_high", "cam_left_wrist", "cam_right_wrist")},
+                      "state": np.zeros(14, np.float32), "prompt": "transfer the cube"})
+
+
+def hostile(requests: int) -> None:
+    """Median and 90th-percentile latency of a quiet client alone and beside a hostile one, as a markdown table."""
+    def latencies(url: str) -> list[float]:
+        robot = RemotePolicy(url, timeout_s=600)
+        robot.reset(EpisodeContext("transfer_cube", 0))
+        obs = observation((120, 160))
+        robot.act(obs, "transfer the cube")
+        out = []
+        for _ in range(requests):
+            start = time.perf_counter()
+            robot.act(obs, "transfer the cube")
+            out.append(time.perf_counter() - start)
+        robot.close()
+        return out
+
+    rows = []
+    with Served("scripted", 1) as url:
+        rows.append(("none (quiet)", latencies(url), 0))
+        for name, kind in (("map bomb, 16 MB", "bomb"), ("largest accepted, 15.2 MB", "largest")):
+            attacker = subprocess.Popen([sys.executable, __file__, "--attack", kind, "--url", url],
+                                        stdout=subprocess.PIPE, text=True)  # its own process: no shared GIL
+            assert attacker.stdout.readline().strip() == "attacking"
+            time.sleep(1.0)
+            measured = latencies(url)
+            attacker.terminate()
+            sent = int(attacker.communicate(timeout=60)[0].strip() or 0)
+            rows.append((name, measured, sent))
+    quiet = statistics.median(rows[0][1])
+    print("\n| other client sends | messages it sent | median latency ms | p90 latency ms | median / quiet |")
+    print("|---|---|---|---|---|")
+    for name, values, sent in rows:
+        values = sorted(values)
+        p90 = values[int(0.9 * (len(values) - 1))]
+        print(f"| {name} | {sent} | {statistics.median(values) * 1000:.2f} | {p90 * 1000:.2f} | "
+              f"{statistics.median(values) / quiet:.2f}x |", flush=True)
+
+
+def attack(kind: str, url: str) -> None:
+    """Send one worst-case message after another until terminated; print how many were answered."""
+    import signal
+
+    from websockets.sync.client import connect
+
+    message = map_bomb() if kind == "bomb" else largest_accepted()
+    sent = 0
+
+    def stop(*_: object) -> None:
+        print(sent, flush=True)
+        sys.exit(0)
+
+    signal.signal(signal.SIGTERM, stop)
+    with connect(url, max_size=None, open_timeout=30) as ws:
+        ws.recv(timeout=30)
+        print("attacking", flush=True)
+        while True:
+            ws.send(message)
+            ws.recv(timeout=60)
+            sent += 1
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=15)
@@ -162,9 +240,18 @@ def main() -> None:
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--policy", default="vidar", help=argparse.SUPPRESS)
     parser.add_argument("--max-batch", type=int, default=1, help=argparse.SUPPRESS)
+    parser.add_argument("--hostile", action="store_true", help="only the latency beside a hostile client")
+    parser.add_argument("--attack", choices=["bomb", "largest"], help=argparse.SUPPRESS)
+    parser.add_argument("--url", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         child(args)
+        return
+    if args.attack:
+        attack(args.attack, args.url)
+        return
+    if args.hostile:
+        hostile(args.requests)
         return
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; vidar policy: tiny DiT random init, "
           f"72x64 unified frame, 8 frames, {args.steps} UniPC steps, K=3, heuristic, ResNet-18 IDM")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 
 import imageio.v3 as iio
 import lightning as L  # first: triton before MuJoCo's GL (see vidar/commands/evaluate.py)
@@ -264,3 +265,17 @@ def test_eval_exits_non_zero_naming_the_failed_episodes_and_keeps_the_finished(c
     finally:
         CrashingPolicy.crash_on = set()
     assert json.loads((tmp_path / "results.json").read_text())["episodes"] == 1
+
+
+def test_a_failed_evaluation_is_logged_and_training_goes_on_to_its_checkpoint(tmp_path, caplog):
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    callback = AlohaEvalCallback(lambda module: BrokenPolicy(chunk=20), task="transfer_cube", episodes=1,
+                                 every_n_steps=1, max_steps=20, video_episodes=0, **SMALL)
+    checkpoint = ModelCheckpoint(dirpath=tmp_path / "checkpoints", every_n_train_steps=2, save_last=True, save_top_k=0)
+    trainer = L.Trainer(max_steps=2, accelerator="cpu", logger=False, callbacks=[callback, checkpoint],
+                        enable_progress_bar=False, enable_model_summary=False, default_root_dir=tmp_path)
+    with caplog.at_level(logging.ERROR):
+        trainer.fit(TinyModule(), DataLoader(TensorDataset(torch.randn(4, 2)), batch_size=2))
+    assert trainer.global_step == 2 and (tmp_path / "checkpoints" / "last.ckpt").is_file()
+    assert "the evaluation at step 1 failed; training goes on" in caplog.text
