@@ -166,3 +166,36 @@ def test_clip_reranker_scores_the_mean_frame_text_similarity_from_a_local_folder
         ClipReranker()
     with pytest.raises(ConfigError, match="has no config.json"):
         ClipReranker(pretrained=str(tmp_path))
+
+
+class Miscounting(HeuristicReranker):
+    """A reranker that returns one score too many (or a NaN), as a broken plugin would."""
+
+    extra, nan = 1, False
+
+    def rank(self, candidates):
+        k = len(candidates) + self.extra
+        scores = torch.zeros(k)
+        if self.nan:
+            scores[0] = float("nan")
+        return Ranking(scores, [{}] * k)
+
+
+@pytest.mark.parametrize("extra, nan, phrase", [(1, False, r"scores of shape \(4,\) for 3 candidates"),
+                                                (-1, False, r"scores of shape \(2,\) for 3 candidates"),
+                                                (0, True, "NaN or infinite scores")])
+def test_a_reranker_breaking_its_contract_is_named_with_its_distribution(extra, nan, phrase):
+    from vidar.errors import PluginError
+    from vidar.registry import get_entry
+    from vidar.rerank.base import checked_ranking
+
+    broken = Miscounting()
+    broken.extra, broken.nan = extra, nan
+    broken.plugin_entry = get_entry("reranker", "heuristic")
+    videos = torch.zeros(3, 4, 3, 12, 16)
+    with pytest.raises(PluginError, match=f"reranker 'heuristic' from distribution 'vidar': rank\\(\\) returned {phrase}"):
+        checked_ranking(broken, Candidates(videos, videos[0, 0], "x"))
+    from omegaconf import OmegaConf
+
+    built = builders.build_reranker(OmegaConf.create({"name": "heuristic"}))  # the builder records the entry
+    assert built.plugin_entry.name == "heuristic" and built.plugin_entry.distribution == "vidar"

@@ -11,6 +11,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 import pytest
 import torch
 
+from vidar.errors import ConfigError
 from vidar.rerank import Candidates
 from vidar.rerank.vlm import VLMReranker, parse_index
 
@@ -123,11 +124,33 @@ def test_a_later_good_reply_after_a_500_is_used(server, monkeypatch):
     assert ranking.best == 1 and ranking.details[1]["requests"] == 2
 
 
-def test_a_missing_key_falls_back_without_a_request(server, monkeypatch, caplog, compose_config):
+def test_a_missing_key_is_a_config_error_at_build_and_a_key_gone_later_falls_back(server, monkeypatch, caplog,
+                                                                                   compose_config):
     monkeypatch.delenv("VIDAR_TEST_VLM_KEY", raising=False)
+    with pytest.raises(ConfigError, match="environment variable VIDAR_TEST_VLM_KEY, which is not set"):
+        reranker(server)
+    monkeypatch.setenv("VIDAR_TEST_VLM_KEY", KEY)
+    vlm = reranker(server)
+    monkeypatch.delenv("VIDAR_TEST_VLM_KEY")  # unset while serving: counted, and the fallback decides
     with caplog.at_level(logging.WARNING, logger="vidar.rerank.vlm"):
-        ranking = reranker(server).rank(three_candidates())
+        ranking = vlm.rank(three_candidates())
     assert server.requests == [] and "VIDAR_TEST_VLM_KEY" in caplog.text and "is not set" in caplog.text
-    assert len(ranking.scores) == 3
+    assert len(ranking.scores) == 3 and vlm.fallbacks == 1
     node = compose_config("reranker=vlm").reranker  # the config names the variable, never holds the key
     assert node.params.api_key_env == "OPENAI_API_KEY" and "key" not in {k for k in node.params if k != "api_key_env"}
+
+
+def test_on_error_raise_makes_a_failed_ranking_an_error_and_the_call_log_is_bounded(server, monkeypatch):
+    from vidar.rerank.vlm import RerankError
+
+    monkeypatch.setenv("VIDAR_TEST_VLM_KEY", KEY)
+    server.script = [("reply", "no idea")]
+    with pytest.raises(RerankError, match="no ranking.*on_error=raise"):
+        reranker(server, max_retries=0, on_error="raise").rank(three_candidates())
+    server.script = [("reply", "1")] * 5
+    vlm = reranker(server, max_calls_kept=2)
+    for _ in range(5):
+        vlm.rank(three_candidates())
+    assert len(vlm.calls) == 2 and vlm.fallbacks == 0
+    with pytest.raises(ConfigError, match="on_error must be one of fallback, raise"):
+        reranker(server, on_error="ignore")

@@ -270,3 +270,19 @@ def test_the_fewshot_experiment_fine_tunes_on_the_selected_episodes_with_and_wit
     assert [s["name"] for s in none["video"]] == ["finetune"] and none["video"][0]["global_step"] == 2
     logged = next((tmp_path / "none/video/finetune").rglob("metrics.csv")).read_text().splitlines()[0]
     assert "val/imagined_psnr" in logged and "val/loss" in logged
+
+
+def test_a_run_whose_video_stage_cannot_load_stops_before_any_stage_trains(compose_config, tmp_path):
+    from conftest import TINY_DATA
+
+    cfg = compose_config(*TINY_DATA, "backbone=wan22", tiny=False)
+    with pytest.raises(ConfigError, match="backbone=wan22 preset=ti2v_5b needs weights"):
+        train(cfg, tmp_path / "run")
+    assert not (tmp_path / "run" / "idm").exists()  # nothing trained, nothing collected
+    missing = tmp_path / "no_weights"
+    cfg = compose_config(*TINY_DATA, "backbone=wan22", f"backbone.pretrained={missing}", tiny=False)
+    with pytest.raises(ConfigError, match=f"weights folder {missing} does not exist"):
+        train(cfg, tmp_path / "run")
+    (missing / "vae").mkdir(parents=True)
+    with pytest.raises(ConfigError, match="lacks transformer/, text_encoder/, tokenizer/"):
+        train(cfg, tmp_path / "run")

@@ -45,6 +45,10 @@ def create_plugin(kind: str, node: DictConfig, interface: type) -> Any:
             f"{kind} '{node.name}' from distribution '{entry.distribution}' built a {type(obj).__name__}, "
             f"not a {interface.__module__}.{interface.__name__}"
         )
+    try:  # so the checks at its boundary can name the plugin and its distribution
+        obj.plugin_entry = registry.get_entry(kind, node.name)
+    except AttributeError:  # a class with __slots__ or a read-only attribute: messages name its type instead
+        pass
     return obj
 
 

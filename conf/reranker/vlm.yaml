@@ -1,7 +1,8 @@
 # A vision-language model ranks the K candidates (vidar.rerank.vlm), as the paper does with GPT-4o, through any
 # OpenAI-compatible chat-completions endpoint: OpenAI, or vLLM / Ollama serving a VLM locally, e.g.
 # reranker=vlm reranker.params.base_url=http://gpu-box:8000/v1 reranker.params.model=Qwen/Qwen2.5-VL-7B-Instruct
-# pip install -e ".[vlm]"; the key is read from the environment variable api_key_env, never from a config.
+# pip install -e ".[vlm]"; the key is read from the environment variable api_key_env (unset at build: an error),
+# never from a config.
 name: vlm
 params:
   model: gpt-4o
@@ -13,4 +14,6 @@ params:
   backoff: 1.0              # seconds before the first retry
   max_tokens: 16
   detail: low               # image detail the endpoint is asked for
-  fallback: heuristic       # who decides when no usable answer comes (heuristic | none)
+  fallback: heuristic       # who decides when no usable answer comes (heuristic | none); counted in `fallbacks`
+  on_error: fallback        # fallback | raise: a ranking the endpoint cannot give is an error instead
+  max_calls_kept: 256       # the latest calls kept in `calls` (a long-running server keeps only these)

@@ -11,6 +11,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -66,6 +67,12 @@ class Backbone(nn.Module, ABC):
     #: True when encode / encode_text are frozen (never trained), so their outputs may be cached on disk
     #: (`video.encoding_cache`, vidar.video.cache)
     frozen_encoders: bool = False
+
+    @classmethod
+    def preflight(cls, **params: Any) -> None:
+        """Check, without loading any weights, that `params` (the node `backbone.params`) can build this backbone:
+        weights folders and their parts. A ConfigError otherwise; `train` calls it before its first stage, so a
+        run that cannot reach its video stages stops in seconds. Nothing to check by default."""
 
     @abstractmethod
     def encode(self, video: Tensor) -> Tensor:

@@ -37,13 +37,7 @@ def load_local_parts(
     No folder, a missing one, a missing part or one that fails to load is a ConfigError saying which,
     followed by `layout_help(folder)`; `needs` names what asked for the weights ("backbone=... preset=...").
     """
-    if folder is None:
-        raise ConfigError(f"{needs} needs weights: {layout_help('PATH')}")
-    root = Path(folder).expanduser()
-    missing = [name + "/" for name in loaders if not (root / name).is_dir()]
-    if not root.is_dir() or missing:
-        what = "does not exist" if not root.is_dir() else f"lacks {', '.join(missing)}"
-        raise ConfigError(f"weights folder {root} {what}; {layout_help(root)}")
+    root = check_local_parts(folder, list(loaders), needs, layout_help)
     parts = []
     for name, load in loaders.items():
         try:
@@ -53,6 +47,19 @@ def load_local_parts(
         except Exception as exc:  # OSError, ValueError, safetensors' SafetensorError (a corrupt file), ...
             raise ConfigError(f"cannot load {root / name}: {type(exc).__name__}: {exc}; {layout_help(root)}") from exc
     return tuple(parts)
+
+
+def check_local_parts(folder: str | Path | None, names: Iterable[str], needs: str,
+                      layout_help: Callable[[Any], str]) -> Path:
+    """The folder, when it holds every part `names` as a subfolder; a ConfigError saying what is missing otherwise."""
+    if folder is None:
+        raise ConfigError(f"{needs} needs weights: {layout_help('PATH')}")
+    root = Path(folder).expanduser()
+    missing = [name + "/" for name in names if not (root / name).is_dir()]
+    if not root.is_dir() or missing:
+        what = "does not exist" if not root.is_dir() else f"lacks {', '.join(missing)}"
+        raise ConfigError(f"weights folder {root} {what}; {layout_help(root)}")
+    return root
 
 
 def load_diffusers_model(cls: type[Model], folder: Path, dtype: torch.dtype) -> Model:
@@ -163,6 +170,23 @@ class DiffusersBackbone(Backbone):
     condition_latent_frames = 1
     frozen_encoders = True  # the VAE and text encoders never train: video.encoding_cache may store their outputs
     temporal_stride: int = 4
+
+    parts: tuple[str, ...] = ()
+    """The subfolders a real preset's weights folder holds (diffusers' layout)."""
+
+    @classmethod
+    def layout_help(cls, folder: Any) -> str:
+        """What a real preset expects on disk."""
+        return f"backbone.pretrained={folder} must be a local diffusers-format folder holding {', '.join(cls.parts)}"
+
+    @classmethod
+    def preflight(cls, preset: str | None = None, pretrained: str | None = None, dtype: str = "float32",
+                  **params: Any) -> None:
+        """The preset and dtype are known, and a real preset's folder holds every part (nothing is loaded)."""
+        preset = preset or next(iter(cls.presets))
+        cls.weights_dtype(preset, dtype)
+        if preset != "tiny":
+            check_local_parts(pretrained, cls.parts, f"backbone={cls.name} preset={preset}", cls.layout_help)
 
     @classmethod
     def weights_dtype(cls, preset: str, dtype: str) -> torch.dtype:

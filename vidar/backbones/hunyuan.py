@@ -155,6 +155,8 @@ class HunyuanBackbone(DiffusersBackbone):
     """HunyuanVideo-I2V in vidar's convention: 16-channel scaled VAE latents, first latent frame token-replaced."""
 
     name, presets, frozen_parts = "hunyuan", PRESETS, ("vae", "text_encoder", "text_encoder_2")
+    parts = ("transformer", "vae", "text_encoder", "text_encoder_2", "tokenizer", "tokenizer_2")
+    layout_help = staticmethod(layout_help)
     tokenizer_parts = ("tokenizer", "tokenizer_2")
 
     def __init__(

@@ -107,6 +107,8 @@ class Wan22Backbone(DiffusersBackbone):
     """Wan2.2 TI2V in vidar's convention: 48-channel VAE latents, first latent frame clean at timestep 0."""
 
     name, presets, frozen_parts = "wan22", PRESETS, ("vae", "text_encoder")
+    parts = ("transformer", "vae", "text_encoder", "tokenizer")
+    layout_help = staticmethod(layout_help)
 
     def __init__(
         self,

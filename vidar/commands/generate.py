@@ -17,7 +17,7 @@ from vidar.data.sources import target_episodes
 from vidar.errors import ConfigError
 from vidar.policies.frames import FrameDecoder
 from vidar.policies.vidar import build_reranker
-from vidar.rerank.base import Candidates
+from vidar.rerank.base import Candidates, checked_ranking
 from vidar.runs import has_idm, load_idm, load_video, video_stage_weights
 from vidar.video.io import to_uint8_frames, write_mp4, write_strip
 
@@ -58,7 +58,7 @@ def generate(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     if reranker is not None and len(seeds) > 1:
         idm_run = cfg.get("idm_run") or run
         decoder = FrameDecoder(load_idm(idm_run, device)[0]) if has_idm(idm_run) else None
-        ranking = reranker.rank(Candidates(videos, first[0], instruction, d.fps, spec, decode=decoder))
+        ranking = checked_ranking(reranker, Candidates(videos, first[0], instruction, d.fps, spec, decode=decoder))
     outputs = []
     for seed, video in zip(seeds, videos):
         frames = to_uint8_frames(video)

@@ -182,6 +182,28 @@ def for_embodiment(cfg: DictConfig, spec: EmbodimentSpec) -> None:
             del cfg.stage["pretrain"]
 
 
+def preflight(cfg: DictConfig) -> None:
+    """Check what every stage of the run needs before the first starts, so a run that cannot finish stops in
+    seconds with the error it would reach later: the backbone's weights folder and its parts (without
+    loading them), and each pre-training source's folder (or how to make it)."""
+    if cfg.target not in ("video", "all"):
+        return
+    from vidar import registry
+
+    factory = registry.load("backbone", cfg.backbone.name)
+    check = getattr(factory, "preflight", None)
+    if callable(check):
+        check(**(builders.plain(cfg.backbone.get("params")) or {}))
+    for name, stage in (cfg.get("stage") or {}).items():
+        if stage.get("data", "target") != "mixture":
+            continue
+        for source in cfg.data.get("mixture") or []:
+            root = Path(str(source.root)).expanduser()
+            if not source.get("generate") and not root.is_dir():
+                raise ConfigError(f"stage {name} trains on data.mixture, whose source {root} does not exist and has "
+                                  "no `generate`; download it there, fix its root, or leave the stage out")
+
+
 def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     """Train what `cfg.target` names, in `run_dir`; returns (and writes) a summary."""
     if cfg.target not in TARGETS:
@@ -189,6 +211,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     require_strategy(cfg.trainer.get("strategy"))
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     run_dir.mkdir(parents=True, exist_ok=True)
+    preflight(cfg)  # before any data is collected or any stage trains
     spec = target_embodiment(cfg.data)
     for_embodiment(cfg, spec)
     if rank_zero_only.rank == 0:  # written first, so a run still training can be generated from and evaluated

@@ -29,7 +29,7 @@ from vidar.errors import ConfigError
 from vidar.policies.base import Policy
 from vidar.policies.frames import FrameDecoder, module_device, steps_of, to_control_rate
 from vidar.protocol import EpisodeContext, Observation
-from vidar.rerank.base import Candidates, Reranker
+from vidar.rerank.base import Candidates, Reranker, checked_ranking
 from vidar.video.io import to_uint8_frames
 
 if TYPE_CHECKING:
@@ -223,7 +223,7 @@ class VidarPolicy:
         start = time.perf_counter()
         candidates = Candidates(videos, observation, instruction, self.fps, self.spec, decode=self.decoder)
         if self.candidates > 1 and self.reranker is not None:
-            ranking = self.reranker.rank(candidates)
+            ranking = checked_ranking(self.reranker, candidates)
             chosen, scores, details = ranking.best, [round(float(s), 6) for s in ranking.scores], ranking.details
         else:
             chosen, scores, details = 0, [0.0], [{}]

@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from vidar.embodiment import ALOHA, EmbodimentSpec
-from vidar.errors import ConfigError
+from vidar.errors import ConfigError, PluginError
 
 
 def best_index(scores: Tensor) -> int:
@@ -107,6 +107,31 @@ class Reranker(ABC):
     def select(self, candidates: Candidates) -> int:
         """The index of the candidate to keep."""
         return self.rank(candidates).best
+
+
+def checked_ranking(reranker: Reranker, candidates: Candidates) -> Ranking:
+    """`reranker.rank(candidates)` held to the contract: K finite scores (a 1-D tensor) and K details (dicts).
+
+    A violation is a PluginError naming the reranker and its distribution (what `builders.create_plugin`
+    recorded on it as `plugin_entry`), never a silent pick of the wrong candidate or an IndexError later.
+    """
+    k = len(candidates)
+    ranking = reranker.rank(candidates)
+    entry = getattr(reranker, "plugin_entry", None)
+    who = (f"reranker '{entry.name}' from distribution '{entry.distribution}'" if entry is not None
+           else f"reranker {type(reranker).__name__}")
+    if not isinstance(ranking, Ranking):
+        raise PluginError(f"{who}: rank() returned a {type(ranking).__name__}, not a vidar.rerank.Ranking")
+    scores = torch.as_tensor(ranking.scores)
+    if scores.dim() != 1 or scores.numel() != k:
+        raise PluginError(f"{who}: rank() returned scores of shape {tuple(scores.shape)} for {k} candidates; "
+                          f"it must return one score per candidate, shape ({k},)")
+    if not torch.isfinite(scores.float()).all():
+        raise PluginError(f"{who}: rank() returned NaN or infinite scores {scores.tolist()}")
+    if len(ranking.details) != k or not all(isinstance(d, dict) for d in ranking.details):
+        raise PluginError(f"{who}: rank() returned {len(ranking.details)} details for {k} candidates; it must "
+                          "return one dict of named terms per candidate")
+    return ranking
 
 
 def check_weights(weights: Mapping[str, float], known: tuple[str, ...], name: str) -> dict[str, float]:

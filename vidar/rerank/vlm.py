@@ -6,14 +6,17 @@ consistency across the three views, no objects or colour blocks that appear or v
 to the smallest index) and `frames` uniformly sampled frames of every candidate as JPEG images, and
 answers with an index, parsed robustly. Calls time out, are retried a bounded number of times with
 exponential backoff, and when no usable answer comes (no key, errors, garbage, an index out of range)
-the `fallback` reranker decides and the reason is logged. The API key is read from the environment
-variable `api_key_env` at call time: it never enters a config, a log, a checkpoint or a results file.
-Every call's latency and token counts are kept in `calls` and in the ranking's details.
+the `fallback` reranker decides, the reason is logged and `fallbacks` counts it (`on_error=raise` makes it an
+error instead). The API key is read from the environment variable `api_key_env`: a variable unset when the
+reranker is built is a ConfigError; it is read again at each call and never enters a config, a log, a
+checkpoint or a results file. The latest `max_calls_kept` calls' latency and token counts are kept in
+`calls`, and each ranking's in its details.
 """
 
 from __future__ import annotations
 
 import base64
+import collections
 import logging
 import os
 import re
@@ -22,7 +25,7 @@ from typing import Any
 
 import torch
 
-from vidar.errors import ConfigError
+from vidar.errors import ConfigError, VidarError
 from vidar.rerank.base import Candidates, Ranking, Reranker
 from vidar.rerank.clip import uniform_frames
 
@@ -56,12 +59,27 @@ def jpeg_data_url(frame: torch.Tensor, quality: int = 85) -> str:
     return "data:image/jpeg;base64," + base64.b64encode(data).decode("ascii")
 
 
+ON_ERROR = ("fallback", "raise")
+"""What the VLM reranker does when the endpoint gives no ranking: the fallback reranker decides, or an error."""
+
+
+class RerankError(VidarError):
+    """The reranker could not rank and was told not to fall back."""
+
+
 class VLMReranker(Reranker):
     """Ask a chat-completions VLM for the best of K candidates; the chosen one scores 1, the others 0."""
 
     def __init__(self, model: str = "gpt-4o", base_url: str | None = None, api_key_env: str = "OPENAI_API_KEY",
                  frames: int = 6, timeout: float = 60.0, max_retries: int = 2, backoff: float = 1.0,
-                 max_tokens: int = 16, detail: str = "low", fallback: str | None = "heuristic") -> None:
+                 max_tokens: int = 16, detail: str = "low", fallback: str | None = "heuristic",
+                 on_error: str = "fallback", max_calls_kept: int = 256) -> None:
+        if on_error not in ON_ERROR:
+            raise ConfigError(f"reranker.params.on_error must be one of {', '.join(ON_ERROR)}, got {on_error!r}")
+        if not os.environ.get(api_key_env):
+            raise ConfigError(f"reranker=vlm reads its API key from the environment variable {api_key_env}, which is "
+                              f"not set: export {api_key_env}=<key> (the key never enters a config), point "
+                              "reranker.params.api_key_env at the variable that holds it, or choose another reranker")
         if not 5 <= int(frames) <= 7:
             log.warning("reranker=vlm with %d frames per video; the paper samples 5-7", frames)
         if int(max_retries) < 0 or float(timeout) <= 0:
@@ -70,12 +88,19 @@ class VLMReranker(Reranker):
         self.frames, self.timeout, self.max_retries = int(frames), float(timeout), int(max_retries)
         self.backoff, self.max_tokens, self.detail = float(backoff), int(max_tokens), detail
         self.fallback = _fallback(fallback)
-        self.calls: list[dict[str, Any]] = []
+        self.on_error = on_error
+        self.calls: collections.deque[dict[str, Any]] = collections.deque(maxlen=int(max_calls_kept))
+        """The latest calls (a long-running server keeps only these)."""
+        self.fallbacks = 0
+        """Rankings the endpoint could not give, decided by `fallback` (counted; details carry the reason)."""
 
     def rank(self, candidates: Candidates) -> Ranking:
         k = len(candidates)
         index, reason, stats = self._ask(candidates)
         if index is None:
+            if self.on_error == "raise":
+                raise RerankError(f"reranker=vlm got no ranking: {reason} (reranker.params.on_error=raise)")
+            self.fallbacks += 1
             log.warning("reranker=vlm: %s; falling back to %s", reason,
                         type(self.fallback).__name__ if self.fallback else "the first candidate")
             ranking = self.fallback.rank(candidates) if self.fallback else Ranking(
