@@ -32,6 +32,10 @@ def test_installed_plugin_is_listed_with_its_distribution(run_cli, plugin_site):
     assert "vidar-example-plugin" in rows["conv3d"] and "vidar-example-plugin" in rows["sharpness"]
     assert rows["so101"].split()[0] == "embodiment" and "vidar-example-plugin" in rows["so101"]
     assert rows["aloha_real"].split()[0] == "embodiment" and "vidar " in rows["aloha_real"]
+    checked = run_cli("list", "--check", env=with_plugin(plugin_site))  # imports each and finds its shipped YAML
+    assert checked.returncode == 0, checked.stdout + checked.stderr
+    statuses = {line.split()[1]: line.split()[2] for line in checked.stdout.splitlines()[1:]}
+    assert all(statuses[name] == "ok" for name in ("conv3d", "sharpness", "hold", "so101", "vidar", "tiny_dit"))
 
 
 def test_a_plugin_robot_is_found_by_name_and_reads_a_dataset_as_itself(plugin_site, tmp_path):

@@ -140,3 +140,16 @@ def test_a_bug_inside_a_plugins_constructor_keeps_its_message_and_a_wrong_param_
     assert "does not accept" not in message
     with pytest.raises(ConfigError, match=r"reranker 'buggy' does not accept its params \['colour'\]"):
         create_plugin("reranker", OmegaConf.create({"name": "buggy", "params": {"colour": 1}}), Reranker)
+
+
+def test_list_check_breaks_a_plugin_whose_package_ships_no_config(monkeypatch):
+    from vidar import registry
+    from vidar.commands.listing import status
+
+    shipped = registry.get_entry("reranker", "heuristic")
+    assert status(shipped, check=True) == "ok" and registry.shipped_config(shipped).name == "heuristic.yaml"
+    bare = registry.Entry("reranker", "no_yaml", "vidar.rerank.heuristic:HeuristicReranker", "someones-plugin", "1.0")
+    monkeypatch.setattr(registry, "load", lambda kind, name: object())  # it imports fine; only its YAML is missing
+    assert registry.shipped_config(bare) is None and status(bare, check=True).startswith("broken: ships no conf/reranker/no_yaml.yaml inside package vidar")
+    robot = registry.get_entry("embodiment", "aloha")
+    assert status(robot, check=True) == "ok"  # embodiments need no config file

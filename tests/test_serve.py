@@ -10,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.error
 import urllib.request
 
 import msgpack
@@ -514,3 +515,14 @@ def test_sigterm_stops_the_server_as_ctrl_c_does(cache_dir, tmp_path):
         assert server.returncode == 0 and "stopped after 0 replies" in output
     finally:
         server.kill()
+
+
+def test_healthz_says_503_when_the_worker_is_gone():
+    with served(EchoPolicy()) as (url, server):
+        server._loop.call_soon_threadsafe(server._worker_task.cancel)
+        time.sleep(0.2)
+        with pytest.raises(urllib.error.HTTPError) as unavailable:
+            urllib.request.urlopen(url.replace("ws", "http", 1) + "/healthz", timeout=TIMEOUT)
+        assert unavailable.value.code == 503 and json.loads(unavailable.value.read())["status"] == "worker stopped"
+        with pytest.raises(RuntimeError, match="the policy's worker stopped"):
+            WebsocketClientPolicy(url).infer(observation(1.0))

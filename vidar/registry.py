@@ -114,6 +114,34 @@ def create(kind: str, name: str, **kwargs: Any) -> Any:
     return factory(**kwargs)
 
 
+CONFIG_GROUPS = ("backbone", "idm", "reranker", "policy")
+"""Kinds chosen by a Hydra config group (`backbone=NAME` reads conf/backbone/NAME.yaml); embodiments need none."""
+
+
+def package_conf(entry: Entry) -> Path | None:
+    """The `conf/` folder an entry's distribution ships its configs in (vidar's own for the built-ins), found
+    without importing plugin code; None when there is none."""
+    if entry.distribution == "vidar":
+        from vidar.paths import config_dir
+
+        return config_dir()
+    try:
+        spec = importlib.util.find_spec(entry.top_level_package)
+    except (ImportError, ValueError):
+        return None
+    for location in (spec.submodule_search_locations or []) if spec is not None else []:
+        if (Path(location) / "conf").is_dir():
+            return Path(location) / "conf"
+    return None
+
+
+def shipped_config(entry: Entry) -> Path | None:
+    """The config file `<kind>=<name>` composes (conf/<kind>/<name>.yaml of the entry's package), or None."""
+    conf = package_conf(entry)
+    path = None if conf is None else conf / entry.kind / f"{entry.name}.yaml"
+    return path if path is not None and path.is_file() else None
+
+
 def config_dirs() -> list[Path]:
     """`conf/` folders shipped inside the packages of installed plugins (for the Hydra search path).
 

@@ -31,11 +31,15 @@ def list_command(args: Sequence[str]) -> int:
 
 
 def status(entry: registry.Entry, check: bool) -> str:
-    """'available', read from metadata; with check, whether the import works."""
+    """'available', read from metadata; with check, whether the import works and, for a kind chosen by a config
+    group, whether its package ships conf/<kind>/<name>.yaml (without it, `<kind>=<name>` cannot compose)."""
     if not check:
         return "available"
     try:
         registry.load(entry.kind, entry.name)
     except VidarError as error:
         return f"broken: {str(error).split(': ', 1)[-1]}"
+    if entry.kind in registry.CONFIG_GROUPS and registry.shipped_config(entry) is None:
+        return (f"broken: ships no conf/{entry.kind}/{entry.name}.yaml inside package {entry.top_level_package} "
+                f"(needed for {entry.kind}={entry.name}; include it as package data)")
     return "ok"

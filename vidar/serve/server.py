@@ -42,6 +42,7 @@ from vidar.serve.messages import BadRequest, Request, RequestReader
 log = logging.getLogger(__name__)
 
 HARD_LIMIT_FACTOR = 4  # messages beyond this many times max_message_bytes close the connection (websockets' max_size)
+MAX_QUEUE = 2  # frames websockets buffers per connection: at most MAX_QUEUE x max_size bytes a client can park here
 
 
 def is_loopback(host: str) -> bool:
@@ -181,7 +182,7 @@ class PolicyServer:
         worker = self._worker_task = asyncio.create_task(self._worker())
         try:
             async with serve(self._handler, self.host, self.port, compression=None,
-                             max_size=self.max_message_bytes * HARD_LIMIT_FACTOR,
+                             max_size=self.max_message_bytes * HARD_LIMIT_FACTOR, max_queue=MAX_QUEUE,
                              process_request=self._process_request) as server:
                 self.port = server.sockets[0].getsockname()[1]
                 log.info("vidar serve: %s on %s (max_batch %d)", self.policy_name, self.url, self.max_batch)
@@ -210,7 +211,9 @@ class PolicyServer:
         """/healthz, and the API key checked before the websocket upgrade (401 without it: no 101 first)."""
         authorized = self._authorized(request.headers.get_all("Authorization"))
         if request.path.split("?")[0] == "/healthz":
-            return connection.respond(http.HTTPStatus.OK, json.dumps(self.health(detailed=authorized)) + "\n")
+            health = self.health(detailed=authorized)
+            code = http.HTTPStatus.OK if health["status"] == "ok" else http.HTTPStatus.SERVICE_UNAVAILABLE
+            return connection.respond(code, json.dumps(health) + "\n")
         if not authorized:
             self.stats["refused"] += 1
             log.warning("vidar serve: refused a connection from %s: missing or wrong API key", connection.remote_address)
@@ -235,7 +238,8 @@ class PolicyServer:
             await connection.close(CloseCode.TRY_AGAIN_LATER,
                                    f"the server already serves {self.max_clients} clients (serve.max_clients)")
             return
-        session = Session(next(self._numbers), fork(self.policy))
+        policy = await self._loop.run_in_executor(self._decoder, fork, self.policy)  # a deep copy can take a while
+        session = Session(next(self._numbers), policy)
         self._sessions.add(session.number)
         self.stats["connections"] += 1
         log.info("vidar serve: client %d connected from %s", session.number, connection.remote_address)
