@@ -526,3 +526,18 @@ def test_healthz_says_503_when_the_worker_is_gone():
         assert unavailable.value.code == 503 and json.loads(unavailable.value.read())["status"] == "worker stopped"
         with pytest.raises(RuntimeError, match="the policy's worker stopped"):
             WebsocketClientPolicy(url).infer(observation(1.0))
+
+
+def test_a_remote_policy_that_loses_its_connection_mid_episode_fails_loudly_or_resumes_when_told():
+    with served(EchoPolicy()) as (url, _):
+        for resume in (False, True):
+            remote = RemotePolicy(url, timeout_s=TIMEOUT, resume_on_reconnect=resume)
+            remote.reset(EpisodeContext("transfer_cube", 5))
+            assert np.all(remote.act(_sim_observation(1.0), "x") == 1.0)
+            remote.close()  # the network drops between two chunks
+            if not resume:
+                with pytest.raises(RemoteError, match="lost mid-episode.*resume_on_reconnect=true"):
+                    remote.act(_sim_observation(2.0), "x")
+            else:
+                assert np.all(remote.act(_sim_observation(2.0), "x") == 2.0)
+            remote.close()

@@ -10,3 +10,5 @@ cameras:                   # the simulator's views -> the camera names the serve
 image_layout: hwc          # hwc | chw (both accepted by vidar serve)
 timeout_s: 300             # a reply later than this closes the connection (it can never answer the next request)
 connect_timeout_s: 30
+resume_on_reconnect: false # a connection lost mid-episode: false = an error (the server would start a new episode);
+                           # true = send this episode's context again (for policies that plan from the observation)

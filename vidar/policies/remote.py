@@ -52,6 +52,7 @@ class RemotePolicy:
         image_layout: str = "hwc",
         timeout_s: float = 300.0,
         connect_timeout_s: float = 30.0,
+        resume_on_reconnect: bool = False,
     ) -> None:
         if not url or not str(url).startswith(("ws://", "wss://")):
             raise ConfigError(f"policy=remote needs policy.url=ws://HOST:PORT (a `python -m vidar serve`), got {url!r}")
@@ -61,6 +62,7 @@ class RemotePolicy:
         self.cameras = dict(CAMERAS if cameras is None else cameras)
         self.image_layout = image_layout
         self.timeout_s, self.connect_timeout_s = float(timeout_s), float(connect_timeout_s)
+        self.resume_on_reconnect = bool(resume_on_reconnect)
         self.metadata: dict[str, Any] = {}
         self._connection: ClientConnection | None = None
         self._requests = 0
@@ -143,7 +145,19 @@ class RemotePolicy:
         from websockets.exceptions import ConnectionClosed
 
         if self._connection is None:
+            mid_episode = not self._new_episode and "episode" not in message
             self.connect()
+            if mid_episode:  # the server keeps episodes per connection: a new one starts at its default otherwise
+                if not self.resume_on_reconnect:
+                    raise RemoteError(f"the connection to {self.url} was lost mid-episode (after {len(self.chunks)} "
+                                      "chunks) and a new connection starts a new episode on the server; reset() to "
+                                      "start one, or set policy.resume_on_reconnect=true to restart this episode's "
+                                      "context there (fine for policies that plan from the observation alone)")
+                c = self.context
+                message = {**message, "episode": {"task": c.task, "seed": int(c.seed), "split": c.split,
+                                                  "instruction": c.instruction or message.get("prompt", "")}}
+                log.warning("remote policy: reconnected to %s mid-episode; the server restarts episode seed %d",
+                            self.url, c.seed)
         self._requests += 1
         request_id = self._requests
         deadline = time.monotonic() + self.timeout_s
@@ -191,4 +205,5 @@ def build(node: DictConfig) -> Policy:
         cameras=None if cameras is None else {str(k): str(v) for k, v in cameras.items()},
         image_layout=str(node.get("image_layout", "hwc")), timeout_s=node.get("timeout_s", 300.0),
         connect_timeout_s=node.get("connect_timeout_s", 30.0),
+        resume_on_reconnect=bool(node.get("resume_on_reconnect", False)),
     )
