@@ -91,7 +91,8 @@ def load_into(module: torch.nn.Module, path: Path, node: DictConfig) -> None:
         load_weights(module, path, identity(node))
         return
     step = check_checkpoint(path, identity(node))
-    module.load_state_dict(torch.load(path, map_location="cpu", weights_only=True)["state_dict"], strict=True)
+    # mmap: only the weights' pages are read, not the optimizer state a Lightning checkpoint also holds
+    module.load_state_dict(torch.load(path, map_location="cpu", weights_only=True, mmap=True)["state_dict"], strict=True)
     log.info("loaded %s, a stage still training (step %d)", path, step)
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -109,9 +109,17 @@ def evaluate_policy(
                 continue
             record = out is not None and k < int(video_episodes)
             context = EpisodeContext(task, episode_seed, split, instruction)
+            inner = tqdm(total=int(max_steps), desc=f"  episode {k} (seed {episode_seed})", unit="step", leave=False,
+                         disable=not progress, dynamic_ncols=True)
+
+            def shown(chunks: int, steps: int, seconds: float, inner: tqdm = inner) -> None:
+                inner.update(steps - inner.n)
+                inner.set_postfix(plans=chunks, last_plan=f"{seconds:.1f}s")
+
             try:
                 row = run_episode(env, policy, context, instruction, max_steps=int(max_steps), record=record,
-                                  video_stride=int(video_stride), stop_on_success=stop_on_success, source=name)
+                                  video_stride=int(video_stride), stop_on_success=stop_on_success, source=name,
+                                  on_chunk=shown)
             except VidarError:  # a bad config or a plugin breaking its contract fails every episode alike: stop
                 raise
             except Exception as error:  # noqa: BLE001 - recorded with its error; the other episodes go on
@@ -120,6 +128,8 @@ def evaluate_policy(
                 if journal is not None:
                     append_journal(journal, {"settings": settings, **errors[-1]})
                 continue
+            finally:
+                inner.close()
             frames, imagined, extra = row.pop("frames"), row.pop("imagined"), row.pop("extra_videos")
             if record and frames:
                 video = out / "videos" / f"episode_{k:03d}_seed{episode_seed}.mp4"
@@ -234,8 +244,12 @@ def run_episode(
     video_stride: int = 2,
     stop_on_success: bool = False,
     source: str = "policy",
+    on_chunk: Callable[[int, int, float], None] | None = None,
 ) -> dict[str, Any]:
     """One rollout: reset, then chunks from `policy.act` executed open-loop until max_steps (or success).
+
+    `on_chunk(chunks, steps, seconds)` is told after each executed chunk how many chunks (plans) and steps the
+    episode has had and how long the last `act` took (the evaluation's progress display).
 
     Cameras are rendered only where they are needed: the observation a chunk ends on (what the policy
     sees next) and, when recording, every `video_stride`-th step.
@@ -245,8 +259,12 @@ def run_episode(
     policy.reset(context)
     frames: list[tuple[int, dict[str, np.ndarray]]] = [(0, _copy(observation.images))] if record else []
     steps, done = 0, False
+    chunks = 0
     while not done and steps < max_steps:
+        asked = time.perf_counter()
         chunk = check_chunk(policy.act(observation, instruction), ALOHA.action_dim, source)
+        acted = time.perf_counter() - asked
+        chunks += 1
         if len(chunk) == 0:
             break
         for i, action in enumerate(chunk):
@@ -259,6 +277,8 @@ def run_episode(
             if (stop_on_success and env.success) or steps >= max_steps:
                 done = True
                 break
+        if on_chunk is not None:
+            on_chunk(chunks, steps, acted)
     imagined, extra = None, {}
     if record and callable(getattr(policy, "imagined_frames", None)):
         imagined = policy.imagined_frames()
