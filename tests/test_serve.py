@@ -541,3 +541,23 @@ def test_a_remote_policy_that_loses_its_connection_mid_episode_fails_loudly_or_r
             else:
                 assert np.all(remote.act(_sim_observation(2.0), "x") == 2.0)
             remote.close()
+
+
+def test_a_slow_episode_start_does_not_hold_the_other_robots():
+    class SlowStart(EchoPolicy):
+        def reset(self, context):
+            super().reset(context)
+            if context.seed == 99:
+                time.sleep(2.0)  # e.g. replay rendering its expert episode
+
+    with served(SlowStart()) as (url, _):
+        other = WebsocketClientPolicy(url)
+        other.infer(observation(1.0))  # its episode has started
+        slow = threading.Thread(target=lambda: WebsocketClientPolicy(url).infer(
+            {**observation(2.0), "episode": {"seed": 99}}))
+        slow.start()
+        time.sleep(0.3)
+        start = time.perf_counter()
+        assert np.all(other.infer(observation(3.0))["actions"] == 3.0)
+        assert time.perf_counter() - start < 1.0
+        slow.join(TIMEOUT)

@@ -293,6 +293,12 @@ class PolicyServer:
         if not self._worker_task or self._worker_task.done():
             self.stats["errors"] += 1
             return "vidar serve: the policy's worker stopped; restart the server"
+        if request.episode is not None or not session.started:  # a slow reset (replay renders the expert) must
+            try:                                                 # not hold the worker the other robots wait on
+                await self._loop.run_in_executor(self._decoder, self._start_episode, job)
+            except Exception as error:  # noqa: BLE001 - the request's error reply; the connection stays open
+                self.stats["errors"] += 1
+                return self._policy_error(job, error)
         await self._queue.put(job)
         closed = asyncio.ensure_future(connection.wait_closed())
         try:
@@ -347,7 +353,8 @@ class PolicyServer:
                     job.future.set_result(reply)
 
     def _act(self, batch: Sequence[Job]) -> list[dict[str, Any] | str]:
-        """Replies for a batch (in the worker thread): reset new episodes, act together, then each reply on its own.
+        """Replies for a batch (in the worker thread; new episodes were reset before): act together, then each
+        reply on its own.
 
         A chunk that fails its check, or a reply whose `chunk_info()` fails, is an error for that request only.
         When the policy itself raises for a batch, it cannot say whose request caused it, so each request is
@@ -355,8 +362,6 @@ class PolicyServer:
         """
         start = time.perf_counter()
         try:
-            for job in batch:
-                self._start_episode(job)
             chunks = act_batch([job.session.policy for job in batch], [job.request.observation for job in batch],
                                [job.request.instruction for job in batch])
         except Exception as error:
@@ -384,6 +389,8 @@ class PolicyServer:
         return f"vidar serve: policy error: {type(error).__name__}: {error}"
 
     def _start_episode(self, job: Job) -> None:
+        """reset() the session's policy for the episode the request starts (in a decoding thread: the session waits
+        for its reply, so nothing else uses its policy meanwhile)."""
         session, episode = job.session, job.request.episode
         if episode is not None or not session.started:
             context = episode or self.reader.default_episode
