@@ -41,7 +41,7 @@ def default_cameras(client: EmbodimentSpec, spec: EmbodimentSpec) -> dict[Any, s
     """{wire names: policy view}: the client's i-th camera (its name and aliases; openpi's names for the
     simulator's ALOHA) feeds the policy's i-th view."""
     out: dict[Any, str] = {}
-    for i, (cam, view) in enumerate(zip(client.cameras, spec.cameras)):
+    for cam, view in zip(client.cameras, spec.cameras):
         openpi = [w for w, v in OPENPI_CAMERAS.items() if v == cam.name] if client.name == SIMULATOR else []
         out[tuple(dict.fromkeys([*openpi, cam.name, *cam.aliases]))] = view.name
     return out

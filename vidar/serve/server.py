@@ -248,7 +248,7 @@ class PolicyServer:
             while True:
                 try:
                     message = await asyncio.wait_for(connection.recv(), self.idle_timeout_s)
-                except TimeoutError:
+                except asyncio.TimeoutError:  # (TimeoutError itself on Python 3.11+)
                     self.stats["idle_closed"] += 1
                     log.info("vidar serve: client %d sent nothing for %g s; closing", session.number,
                              self.idle_timeout_s)
