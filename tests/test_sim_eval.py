@@ -110,6 +110,12 @@ def test_replay_policy_runs_the_idm_on_the_expert_frames_interpolated_to_50_hz(m
                                [[1, 0], [0.5, 0.5], [0, 1]])
 
 
+def test_a_forked_replay_policy_shares_its_idm_and_keeps_its_own_plan():
+    policy = ReplayPolicy(ConstantIDM(), height=36, width=32, **SMALL)
+    other = policy.fork()
+    assert other.model is policy.model and other._plan is not policy._plan and len(other.imagined_frames()) == 0
+
+
 def test_replay_policy_loads_the_idm_of_a_training_run(compose_config, tmp_path):
     cfg = compose_config()
     model = build_idm(cfg.idm, "aloha")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import logging
 from typing import TYPE_CHECKING
 
@@ -77,6 +78,13 @@ class ReplayPolicy:
     def predict(self, frames: np.ndarray) -> np.ndarray:
         """The IDM's real-unit actions float32 [T, 14] for aggregated uint8 frames [T, H, W, 3]."""
         return self.decoder(frames).numpy()
+
+    def fork(self) -> ReplayPolicy:
+        """Another episode stream (one per robot `vidar serve` answers) sharing this one's IDM, not copying it."""
+        clone = copy.copy(self)
+        clone._plan = ChunkedPlan(self._plan.chunk)
+        clone._frames = np.zeros((0, self.height, self.width, 3), dtype=np.uint8)
+        return clone
 
     @property
     def chunk_steps(self) -> int | None:
