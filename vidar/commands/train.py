@@ -93,7 +93,7 @@ def train_video(cfg: DictConfig, run_dir: Path) -> list[StageResult]:
     return results
 
 
-def train_idm(cfg: DictConfig, run_dir: Path) -> StageResult:
+def train_idm(cfg: DictConfig, run_dir: Path, spec: EmbodimentSpec | None = None) -> StageResult:
     """Train the inverse dynamics model on the target demonstrations (and `idm.train.extra_data`, mixed in
     proportion to size); score it on every split (idm/metrics.json).
 
@@ -108,7 +108,7 @@ def train_idm(cfg: DictConfig, run_dir: Path) -> StageResult:
     from vidar.idm.evaluate import write_idm_summary
 
     d = cfg.data
-    spec = target_embodiment(d)
+    spec = spec if spec is not None else target_embodiment(d)
     module = IDMModule(model, lr=optim.get("lr", 5e-4), warmup_steps=optim.get("warmup_steps", 6000),
                        weight_decay=optim.get("weight_decay", 1e-2), gripper_indices=spec.gripper_indices,
                        tolerances=spec.tolerances.tolist())
@@ -219,7 +219,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         write_json(run_dir / EMBODIMENT_RECORD, spec.to_dict())
     summary: dict[str, Any] = {"target": cfg.target, "run_dir": str(run_dir)}
     if cfg.target in ("idm", "all"):  # first: the video stages' simulator evaluation decodes with this IDM
-        r = train_idm(cfg, run_dir)
+        r = train_idm(cfg, run_dir, spec)
         summary["idm"] = r.__dict__ | {"folder": str(r.folder), "weights": str(r.weights)}
     if cfg.target in ("video", "all"):
         summary["video"] = [r.__dict__ | {"folder": str(r.folder), "weights": str(r.weights)}

@@ -98,11 +98,6 @@ class EpisodeRef(ABC):
     def fingerprint(self) -> str:
         """What the episode's content depends on (files, sizes, mtimes): changes when it is re-recorded."""
 
-    @property
-    def cameras(self) -> Mapping[str, Any] | None:
-        """The source's camera map node, as given."""
-        return self.options.cameras
-
     def meta(self) -> dict[str, Any]:
         """The episode's metadata (read once)."""
         if self._meta is None:

@@ -11,9 +11,10 @@ import numpy as np
 import torch
 
 from vidar.errors import ConfigError
+from vidar.protocol import CONTROL_HZ
 
-CONTROL_FPS = 50.0
-"""The ALOHA simulator's (and robot's) control rate."""
+CONTROL_FPS = CONTROL_HZ
+"""The default control rate to interpolate to (the ALOHA simulator's); policies pass their embodiment's."""
 
 
 def to_control_rate(actions: np.ndarray, times: np.ndarray, rate: float = CONTROL_FPS) -> np.ndarray:

@@ -35,7 +35,7 @@ from websockets.frames import CloseCode
 
 from vidar.errors import ConfigError, VidarError
 from vidar.policies.base import Policy, act_batch, embodiment_of, fork
-from vidar.protocol import CONTROL_HZ, check_chunk
+from vidar.protocol import check_chunk
 from vidar.serve import wire
 from vidar.serve.messages import BadRequest, Request, RequestReader
 
@@ -145,7 +145,7 @@ class PolicyServer:
         return {
             "server": "vidar", "version": __version__, "policy": self.policy_name, "embodiment": client.name,
             "action_dim": client.action_dim, "state_dim": client.state_dim, "action_horizon": steps,
-            "control_hz": client.control_hz or CONTROL_HZ, "action_names": list(client.action_names),
+            "control_hz": client.control_hz, "action_names": list(client.action_names),
             "cameras": list(self.reader.cameras), "image_size": None if size is None else [int(n) for n in size],
             "image_format": "uint8 [H, W, 3] or [3, H, W]", "prompt_required": self.reader.prompt is None,
             "max_message_bytes": self.max_message_bytes, "max_batch": self.max_batch,

@@ -6,7 +6,9 @@ apart from collection seeds (0, 1, ...), so a policy is never judged on its trai
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -195,8 +197,6 @@ def read_journal(path: Path, settings: dict[str, Any]) -> dict[int, dict[str, An
     """
     if not path.is_file():
         return {}
-    import json
-
     finished: dict[int, dict[str, Any]] = {}
     for number, line in enumerate(path.read_text().splitlines(), 1):
         try:
@@ -217,9 +217,6 @@ def read_journal(path: Path, settings: dict[str, Any]) -> dict[int, dict[str, An
 
 def append_journal(path: Path, entry: dict[str, Any]) -> None:
     """Add one line to the journal and make it durable before going on."""
-    import json
-    import os
-
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("a") as f:
         f.write(json.dumps(entry, default=str) + "\n")
