@@ -43,7 +43,7 @@ def test_a_run_loads_from_its_weights_and_while_it_trains_from_its_latest_checkp
 def test_the_config_is_written_when_training_starts(compose_config, tmp_path, monkeypatch):
     seen = []
 
-    def stop(cfg, run_dir):
+    def stop(cfg, run_dir, *rest):  # train_idm also gets the resolved embodiment
         seen.append((run_dir / "config.yaml").is_file())
         raise KeyboardInterrupt("stopped on purpose")
 
