@@ -10,9 +10,11 @@ from pathlib import Path
 import lightning as L
 from lightning.pytorch.strategies import FSDPStrategy
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 
 from vidar import builders
+from vidar.errors import ConfigError
 from vidar.paths import config_dir
 from vidar.training.distributed import build_strategy
 
@@ -184,7 +186,15 @@ def test_a_stage_resumes_from_an_fsdp_sharded_checkpoint_folder(run_cli, tmp_pat
     assert first.returncode == 0, first.stderr[-3000:]
     stage = tmp_path / "video/finetune"
     assert (stage / "checkpoints/last.ckpt").is_dir() and (stage / "checkpoints/last.ckpt/meta.pt").is_file()
+    from safetensors.torch import load_file
+
+    from vidar.runs import load_video
+
+    saved = load_file(stage / "weights.safetensors")
     (stage / "weights.safetensors").unlink()  # as if the stage had been stopped after step 2
+    module, _ = load_video(tmp_path, device="cpu")  # a run still training loads from the sharded folder
+    loaded = module.state_dict()
+    assert all(torch.equal(loaded[k], v) for k, v in saved.items()) and set(saved) <= set(loaded)
     (stage / "stage.json").unlink()
     resumed = run_cli("train", *args, "trainer.max_steps=4", timeout=300, env=TESTS_ON_PATH)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
@@ -246,3 +256,34 @@ def test_ranks_with_different_prompts_make_the_same_number_of_encoder_calls(tmp_
 
 def _run_rank(rank, port, folder, prompts, counts):
     _rank_encodes(rank, port, folder, prompts[rank], counts)
+
+
+def test_ddp_collectives_wait_as_long_as_the_simulator_evaluation_may_take(compose_config, tmp_path):
+    import datetime
+
+    cfg = compose_config("trainer=ddp", "trainer.accelerator=cpu", "trainer.devices=2", "callbacks=sim_eval",
+                         "callbacks.aloha_eval.episodes=3", "callbacks.aloha_eval.episode_budget_s=600")
+    trainer = builders.build_trainer(cfg, tmp_path / "stage", max_steps=2)
+    assert trainer.strategy._timeout == datetime.timedelta(minutes=30) + datetime.timedelta(seconds=3 * 600)
+    cfg.trainer.strategy.timeout_s = 120
+    assert builders.build_trainer(cfg, tmp_path / "stage", max_steps=2).strategy._timeout.total_seconds() == 120
+    cfg.trainer.strategy.timeout_s = "soon"
+    with pytest.raises(ConfigError, match="timeout_s must be a positive number"):
+        builders.build_trainer(cfg, tmp_path / "stage", max_steps=2)
+
+
+def test_under_ddp_rank_zero_evaluates_and_every_rank_meets_at_the_barrier(tmp_path):
+    from types import SimpleNamespace
+
+    from vidar.callbacks import AlohaEvalCallback
+
+    evaluated, barriers = [], []
+    callback = AlohaEvalCallback(lambda module: None, episodes=2, episode_budget_s=900)
+    assert callback.wait_budget_s == 1800
+    callback._evaluate = lambda trainer, module, epoch: evaluated.append(trainer.global_rank)
+    for rank in (1, 0):
+        trainer = SimpleNamespace(sanity_checking=False, default_root_dir=str(tmp_path / "finetune"), global_step=5,
+                                  global_rank=rank, is_global_zero=rank == 0, world_size=2,
+                                  strategy=SimpleNamespace(barrier=lambda name, rank=rank: barriers.append((rank, name))))
+        callback.run(trainer, None)
+    assert evaluated == [0] and [r for r, _ in barriers] == [1, 0] and callback._evaluated_step == 5

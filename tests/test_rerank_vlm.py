@@ -154,3 +154,24 @@ def test_on_error_raise_makes_a_failed_ranking_an_error_and_the_call_log_is_boun
     assert len(vlm.calls) == 2 and vlm.fallbacks == 0
     with pytest.raises(ConfigError, match="on_error must be one of fallback, raise"):
         reranker(server, on_error="ignore")
+
+
+def test_fallbacks_are_counted_in_the_evaluations_results_and_each_robot_keeps_its_own_call_log(server, monkeypatch,
+                                                                                                tiny_run, tmp_path):
+    from vidar.policies.base import build_policy, fork
+    from vidar.sim.evaluate import evaluate_policy
+
+    monkeypatch.setenv("VIDAR_TEST_VLM_KEY", KEY)
+    policy = build_policy({"name": "vidar", "run": str(tiny_run), "candidates": 2, "steps": 1, "num_frames": 5,
+                           "device": "cpu", "mode": "open_loop",
+                           "reranker": {"name": "vlm", "params": {"base_url": server.url, "api_key_env": "VIDAR_TEST_VLM_KEY",
+                                                                  "timeout": 2.0, "max_retries": 0, "frames": 5}}})
+    served = fork(policy)
+    assert served.reranker is not policy.reranker and served.reranker.calls is not policy.reranker.calls
+    # the endpoint answers 503 to everything: every plan is decided by the fallback, and counted
+    results = evaluate_policy(policy, "transfer_cube", episodes=1, max_steps=12, camera_height=24, camera_width=32,
+                              out_dir=tmp_path, video_episodes=0, progress=False)
+    plans = len(results["per_episode"][0]["policy"]["chunks"])
+    assert plans >= 1 and results["fallbacks"] == plans == policy.reranker.fallbacks
+    assert json.loads((tmp_path / "results.json").read_text())["fallbacks"] == plans
+    assert served.reranker.fallbacks == 0 and len(served.reranker.calls) == 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import shutil
 
@@ -38,6 +39,31 @@ def test_a_run_loads_from_its_weights_and_while_it_trains_from_its_latest_checkp
     shutil.rmtree(in_progress / "video")
     with pytest.raises(ConfigError, match="holds neither weights.safetensors nor checkpoints/last.ckpt"):
         load_video(in_progress, device="cpu")
+
+
+def test_a_run_training_under_deepspeed_loads_from_its_checkpoint_folder(tiny_run, tmp_path):
+    """DeepSpeed's layout as Lightning writes it: last.ckpt/<tag>/mp_rank_00_model_states.pt with the module's
+    weights and Lightning's own entries (global step, vidar's identity) beside them."""
+    module, _ = load_video(tiny_run, device="cpu")
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    stage = run / "video" / "finetune"
+    lightning = torch.load(stage / LAST, map_location="cpu", weights_only=True)
+    (stage / WEIGHTS).unlink()
+    (stage / LAST).unlink()
+    states = stage / LAST / "checkpoint" / "mp_rank_00_model_states.pt"
+    states.parent.mkdir(parents=True)
+    extra = {k: v for k, v in lightning.items() if k not in ("state_dict", "optimizer_states")}
+    torch.save({"module": {f"_forward_module.{k}": v for k, v in lightning["state_dict"].items()}, **extra}, states)
+    loaded, _ = load_video(run, device="cpu")
+    for (name, a), (_, b) in zip(module.state_dict().items(), loaded.state_dict().items()):
+        torch.testing.assert_close(a, b, msg=name)
+    if importlib.util.find_spec("deepspeed") is not None:
+        return
+    # ZeRO-3 keeps placeholders there; its shards need DeepSpeed itself
+    torch.save({"module": {k: torch.empty(0) for k in lightning["state_dict"]}, **extra}, states)
+    with pytest.raises(ConfigError, match="ZeRO-3 checkpoint.*vidar\\[deepspeed\\]"):
+        load_video(run, device="cpu")
 
 
 def test_the_config_is_written_when_training_starts(compose_config, tmp_path, monkeypatch):

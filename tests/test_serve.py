@@ -177,6 +177,72 @@ def test_concurrent_vidar_requests_sample_in_one_call_and_get_the_actions_they_g
     assert [c["chunk"] for c in copies[0].chunks] == [1] and len(copies[0].imagined_frames()) == 0
 
 
+def test_a_request_failing_in_a_batch_of_four_fails_alone_and_nothing_is_planned_twice(tiny_vidar):
+    rng = np.random.default_rng(1)
+    observations = [_sim_observation(0.0, rng.integers(0, 255, (24, 32, 3), dtype=np.uint8)) for _ in range(4)]
+    instructions = ["transfer the cube", "transfer the cube", "poison", "transfer the cube"]
+    calls, pipeline, reranker = [], tiny_vidar.pipeline, tiny_vidar.reranker
+
+    class Counting:
+        backbone = pipeline.backbone
+
+        def __call__(self, first_frames, *args):
+            calls.append(len(first_frames))
+            return pipeline(first_frames, *args)
+
+    class Poisoned:  # fails on one stream's candidates only
+        def rank(self, candidates):
+            if candidates.instruction == "poison":
+                raise ValueError("cannot rank this one")
+            return reranker.rank(candidates)
+
+    tiny_vidar.pipeline, tiny_vidar.reranker = Counting(), Poisoned()
+    try:
+        copies = [fork(tiny_vidar) for _ in range(7)]
+        for k, policy in enumerate(copies):
+            policy.reset(EpisodeContext("transfer_cube", k % 4 if k < 4 else [0, 1, 3][k - 4]))
+        together = act_batch(copies[:4], observations, instructions)
+        alone = [copies[4 + j].act(observations[i], instructions[i]) for j, i in enumerate([0, 1, 3])]
+    finally:
+        tiny_vidar.pipeline, tiny_vidar.reranker = pipeline, reranker
+    assert calls == [4, 1, 1, 1]  # the batch sampled once, nothing re-run after the failure
+    assert isinstance(together[2], ValueError) and "cannot rank" in str(together[2])
+    for a, b in zip([together[i] for i in (0, 1, 3)], alone):
+        np.testing.assert_allclose(a, b, atol=1e-4)
+    assert [p.planned for p in copies[:4]] == [1, 1, 0, 1]
+
+
+def test_a_failing_request_in_a_served_batch_gets_its_error_and_the_others_their_chunks():
+    class Picky(EchoPolicy):
+        @classmethod
+        def act_batch(cls, policies, observations, instructions):
+            if len(policies) == 1:  # the first request holds the worker while the next four queue up
+                time.sleep(1.0)
+            chunks = super().act_batch(policies, observations, instructions)
+            return [ValueError("negative joints") if o.qpos[0] < 0 else c for o, c in zip(observations, chunks)]
+
+    EchoPolicy.batches = []
+    replies: dict[int, object] = {}
+    with served(Picky(), max_batch=4) as (url, server):
+        def robot(k: int, delay: float) -> None:
+            client = WebsocketClientPolicy(url)
+            time.sleep(delay)
+            try:
+                replies[k] = client.infer(observation(-1.0 if k == 3 else float(k)))["actions"]
+            except RuntimeError as error:
+                replies[k] = error
+
+        threads = [threading.Thread(target=robot, args=(k, 0.0 if k == 0 else 0.4)) for k in range(5)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(60)
+        assert server.stats["answered"] == 4 and server.stats["errors"] == 1
+    assert EchoPolicy.batches == [1, 4]  # acted on once each: the failure re-ran nothing
+    assert "policy error: ValueError: negative joints" in str(replies[3])
+    assert all(np.all(replies[k] == float(k)) for k in (0, 1, 2, 4))
+
+
 def test_frames_of_another_size_or_layout_are_resized_to_the_cameras_size():
     for size, expected in [((48, 64), (48, 64, 3)), (None, (480, 640, 3))]:
         EchoPolicy.seen = []

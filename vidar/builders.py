@@ -122,9 +122,10 @@ def build_trainer(
     overrides: dict[str, Any] = {"default_root_dir": str(stage_dir)}
     if int(node.get("max_steps", -1)) < 0:
         overrides["max_steps"] = int(max_steps)
-    if isinstance(node.get("strategy"), dict):
-        overrides["strategy"] = build_strategy(node.pop("strategy"), model)
     callbacks = build_callbacks(cfg, stage_dir / "checkpoints", ema_decay)
+    if isinstance(node.get("strategy"), dict):
+        wait_s = sum(float(getattr(callback, "wait_budget_s", 0.0)) for callback in callbacks)
+        overrides["strategy"] = build_strategy(node.pop("strategy"), model, extra_wait_s=wait_s)
     if node.get("enable_progress_bar", True):
         from vidar.callbacks.progress import StepProgressBar
 

@@ -18,7 +18,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from vidar import builders
 from vidar.errors import ConfigError
-from vidar.stages import LAST, WEIGHTS, check_checkpoint, load_weights, read_run_config
+from vidar.stages import LAST, WEIGHTS, check_checkpoint, checkpoint_weights, load_weights, read_run_config
 
 if TYPE_CHECKING:
     from vidar.embodiment import EmbodimentSpec
@@ -77,22 +77,22 @@ def video_stage_weights(run: Path, cfg: DictConfig, stage: str | None = None) ->
     stages = list((cfg.get("stage") or {}).keys())
     name = stage or (stages[-1] if stages else None)
     folder = run / "video" / str(name)
-    for candidate in (folder / WEIGHTS, folder / LAST):
-        if candidate.is_file():
+    for candidate in (folder / WEIGHTS, folder / LAST):  # last.ckpt: a file, or a sharded strategy's folder
+        if candidate.exists():
             return candidate
-    finished = [s for s in stages if (run / "video" / s / WEIGHTS).is_file() or (run / "video" / s / LAST).is_file()]
+    finished = [s for s in stages if (run / "video" / s / WEIGHTS).is_file() or (run / "video" / s / LAST).exists()]
     raise ConfigError(f"{folder} holds neither {WEIGHTS} nor {LAST}; video stages of {run} with weights: "
                       f"{finished or 'none'} (train them: python -m vidar train target=video hydra.run.dir={run})")
 
 
 def load_into(module: torch.nn.Module, path: Path, node: DictConfig) -> None:
-    """Load stage weights (safetensors) or a Lightning checkpoint's state dict, checking what model they are."""
+    """Load stage weights (safetensors) or the weights of a Lightning checkpoint (a file or a sharded folder),
+    checking what model they are."""
     if path.suffix == ".safetensors":
         load_weights(module, path, identity(node))
         return
     step = check_checkpoint(path, identity(node))
-    # mmap: only the weights' pages are read, not the optimizer state a Lightning checkpoint also holds
-    module.load_state_dict(torch.load(path, map_location="cpu", weights_only=True, mmap=True)["state_dict"], strict=True)
+    module.load_state_dict(checkpoint_weights(path, module), strict=True)
     log.info("loaded %s, a stage still training (step %d)", path, step)
 
 
@@ -118,7 +118,7 @@ def load_idm(run: str | Path, device: str | torch.device | None = "auto") -> tup
     run = Path(str(run)).expanduser()
     cfg = read_config(run, "policy.run")
     folder = run / "idm"
-    weights = next((p for p in (folder / WEIGHTS, folder / LAST) if p.is_file()), None)
+    weights = next((p for p in (folder / WEIGHTS, folder / LAST) if p.exists()), None)
     if weights is None:
         raise ConfigError(f"{folder / WEIGHTS} does not exist; train the IDM first: python -m vidar train "
                           f"target=idm hydra.run.dir={run}")
@@ -158,4 +158,4 @@ def run_embodiment(run: str | Path, cfg: DictConfig | None = None) -> Embodiment
 def has_idm(run: str | Path) -> bool:
     """Whether a run folder holds IDM weights (finished or in progress)."""
     folder = Path(str(run)).expanduser() / "idm"
-    return (folder / WEIGHTS).is_file() or (folder / LAST).is_file()
+    return (folder / WEIGHTS).is_file() or (folder / LAST).exists()

@@ -37,4 +37,5 @@ aloha_eval:
   every_n_steps: null             # also evaluate every N optimizer steps; null: only at the end of a stage
   at_train_end: true
   skip_stages: [pretrain]         # stage folders not evaluated (pre-training is on other tasks)
+  episode_budget_s: 3600          # longest one episode may take: trainer=ddp's collectives wait episodes x this
   idm_run: null                   # a run whose IDM decodes the video model's frames; null = this run's idm/

@@ -10,3 +10,4 @@ strategy:
   process_group_backend: null    # null: nccl on GPUs, gloo on CPUs
   find_unused_parameters: false
   gradient_as_bucket_view: true
+  timeout_s: auto         # collectives' timeout (s); auto: 30 min + callbacks.aloha_eval's episodes x episode_budget_s

@@ -9,3 +9,4 @@ strategy:
   stage: 2               # ZeRO stage: 1 (optimizer states), 2 (+ gradients), 3 (+ parameters)
   offload_optimizer: false
   offload_parameters: false   # stage 3 only
+  timeout_s: auto         # collectives' timeout (s); auto: 30 min + callbacks.aloha_eval's episodes x episode_budget_s

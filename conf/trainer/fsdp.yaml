@@ -15,3 +15,4 @@ strategy:
   state_dict_type: full                  # full (one file, rank 0) or sharded checkpoints
   cpu_offload: false
   process_group_backend: null
+  timeout_s: auto         # collectives' timeout (s); auto: 30 min + callbacks.aloha_eval's episodes x episode_budget_s

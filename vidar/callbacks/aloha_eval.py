@@ -111,7 +111,9 @@ class AlohaEvalCallback(L.Callback):
     loggers at the current global step, adds them to `trainer.callback_metrics`, and keeps results.json and
     the rollout videos under `<default_root_dir>/eval/step_XXXXXX/`. Only the global-zero process evaluates.
     `skip_stages` names stage folders (e.g. `pretrain`) whose modules are not evaluated; `idm_run` gives the
-    factory the run whose IDM decodes the video model's frames.
+    factory the run whose IDM decodes the video model's frames. Under DDP the other ranks wait for rank 0 at a
+    barrier; `episode_budget_s` x `episodes` is that evaluation's longest expected time (`wait_budget_s`), which
+    `builders.build_trainer` adds to the collectives' timeout (`trainer.strategy.timeout_s: auto`).
     """
 
     def __init__(
@@ -133,6 +135,7 @@ class AlohaEvalCallback(L.Callback):
         at_train_end: bool = True,
         skip_stages: tuple[str, ...] | list[str] = (),
         idm_run: str | None = None,
+        episode_budget_s: float = 3600.0,
     ) -> None:
         super().__init__()
         check_task_split(task, split)
@@ -146,6 +149,9 @@ class AlohaEvalCallback(L.Callback):
                                   "(vidar.callbacks.RunPolicyFactory)")
             self.policy_factory.idm_run = str(idm_run)
         self.every_n_steps = None if every_n_steps is None else int(every_n_steps)
+        if not float(episode_budget_s) > 0:
+            raise ConfigError(f"episode_budget_s must be a positive number of seconds, got {episode_budget_s}")
+        self.episode_budget_s = float(episode_budget_s)
         self.at_train_end = at_train_end
         self.skip_stages = tuple(skip_stages or ())
         self.settings = dict(
@@ -175,13 +181,20 @@ class AlohaEvalCallback(L.Callback):
         Under a sharded strategy (FSDP, ZeRO-3) every rank runs the same seeded rollouts, so that each takes
         part in the forward passes of the shards it holds; rank 0 alone writes and logs them.
         """
-        if trainer.sanity_checking or not (trainer.is_global_zero or sharded(trainer)):
+        if trainer.sanity_checking or Path(trainer.default_root_dir).name in self.skip_stages:
             return None
-        if Path(trainer.default_root_dir).name in self.skip_stages:
-            return None
-        results = in_every_rank_forward(trainer, lambda: self._evaluate(trainer, pl_module, epoch))
+        results = None
+        if trainer.is_global_zero or sharded(trainer):
+            results = in_every_rank_forward(trainer, lambda: self._evaluate(trainer, pl_module, epoch))
+        if trainer.world_size > 1 and not sharded(trainer):  # DDP: the others wait here, not in the next collective
+            trainer.strategy.barrier("vidar_aloha_eval")
         self._evaluated_step = trainer.global_step  # on every rank, so they agree on the next evaluation
         return results if trainer.is_global_zero else None
+
+    @property
+    def wait_budget_s(self) -> float:
+        """The longest the other ranks may wait for one evaluation (DDP: rank 0 evaluates alone)."""
+        return self.settings["episodes"] * self.episode_budget_s
 
     def _evaluate(self, trainer: L.Trainer, pl_module: L.LightningModule, epoch: int | None) -> dict[str, Any] | None:
         epoch = trainer.current_epoch if epoch is None else epoch

@@ -39,6 +39,9 @@ def evaluate(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     kept = f", {results['resumed_episodes']} kept from an earlier run" if results["resumed_episodes"] else ""
     print(f"{results['policy']} on {cfg.task}/{cfg.split}: success rate {results['success_rate']:.2f} over "
           f"{results['episodes']} episodes (reward stages {stages}{kept}); results in {run_dir / 'results.json'}")
+    if results["fallbacks"]:
+        print(f"{results['fallbacks']} rankings were decided by the reranker's fallback (the reasons are in "
+              "results.json's per-episode details); reranker.params.on_error=raise makes them errors")
     if results["errors"]:
         seeds = ", ".join(str(e["seed"]) for e in results["errors"])
         raise EvaluationError(f"{len(results['errors'])} of {cfg.episodes} episodes failed (seeds {seeds}; first: "

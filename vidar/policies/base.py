@@ -16,7 +16,9 @@ and need not keep per-episode history, since a connection may stay open for days
 server deep-copies), `chunk_info()` (what the last act() decided: chosen candidate,
 scores, timings, sent with the reply), `chunk_steps` (the usual chunk length, announced to clients) and
 a classmethod `act_batch(policies, observations, instructions)` acting for several copies at once
-(the server batches concurrent requests through it).
+(the server batches concurrent requests through it). It returns one entry per policy: the chunk, or the
+exception that this policy's request alone raised, so that one bad request fails alone while the others
+are answered from the same call; an exception raised by `act_batch` itself fails the whole batch.
 
 Policies are plugins like backbones and rerankers: a factory registered under the entry-point group
 `vidar.policies` takes the policy's Hydra node (`conf/policy/<name>.yaml`) and returns a `Policy`. The
@@ -30,18 +32,19 @@ import copy
 import importlib
 import logging
 from collections.abc import Callable, Sequence
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from vidar import registry
-from vidar.errors import ConfigError
+from vidar.errors import ConfigError, PluginError
 from vidar.protocol import EpisodeContext, Observation, embodiment_of
 
-__all__ = ["ChunkedPlan", "EpisodeContext", "Observation", "Policy", "act_batch", "build_policy", "embodiment_of", "fork"]
+__all__ = ["ChunkedPlan", "EpisodeContext", "Observation", "Policy", "act_batch", "attempt", "build_policy", "embodiment_of", "fork", "unwrap"]
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 
 @runtime_checkable
@@ -93,13 +96,39 @@ def fork(policy: Policy) -> Policy:
 
 
 def act_batch(policies: Sequence[Policy], observations: Sequence[Observation],
-              instructions: Sequence[str]) -> list[np.ndarray]:
-    """Each policy's next chunk: one call to their class's `act_batch` when they share one, else one act() each."""
+              instructions: Sequence[str]) -> list[np.ndarray | Exception]:
+    """Each policy's next chunk, or the exception its request alone raised (nothing is acted on twice).
+
+    Policies of one class with an `act_batch` classmethod are acted on in one call to it; an exception it raises
+    has no single owner, so it is every policy's entry. Otherwise each policy acts on its own.
+    """
     batched = getattr(type(policies[0]), "act_batch", None)
     if len(policies) > 1 and callable(batched) and all(type(p) is type(policies[0]) for p in policies):
-        return list(batched(policies, observations, instructions))
-    return [policy.act(observation, instruction)
+        outcomes = attempt(lambda: list(batched(policies, observations, instructions)))
+        if isinstance(outcomes, Exception):
+            return [outcomes] * len(policies)
+        if len(outcomes) != len(policies):
+            error = PluginError(f"{type(policies[0]).__name__}.act_batch returned {len(outcomes)} chunks for "
+                                f"{len(policies)} policies; it must return one chunk (or exception) per policy")
+            return [error] * len(policies)
+        return outcomes
+    return [attempt(policy.act, observation, instruction)
             for policy, observation, instruction in zip(policies, observations, instructions)]
+
+
+def attempt(function: Callable[..., T], *args: Any) -> T | Exception:
+    """`function(*args)`, or the exception it raised (for `act_batch` entries)."""
+    try:
+        return function(*args)
+    except Exception as error:  # noqa: BLE001 - returned, as the act_batch contract says
+        return error
+
+
+def unwrap(outcome: T | Exception) -> T:
+    """An `act_batch` entry as act() returns it: the exception raised."""
+    if isinstance(outcome, Exception):
+        raise outcome
+    return outcome
 
 
 def build_policy(node: DictConfig | dict | str) -> Policy:

@@ -26,7 +26,7 @@ from vidar.data.clips import clip_frame_times
 from vidar.embodiment import EmbodimentSpec, get_embodiment
 from vidar.data.observation import aggregate, build_prompt, layout
 from vidar.errors import ConfigError
-from vidar.policies.base import Policy
+from vidar.policies.base import Policy, attempt, unwrap
 from vidar.policies.frames import FrameDecoder, module_device, steps_of, to_control_rate
 from vidar.protocol import EpisodeContext, Observation
 from vidar.rerank.base import Candidates, Reranker, checked_ranking
@@ -110,14 +110,17 @@ class VidarPolicy:
 
     def act(self, observation: Observation, instruction: str) -> np.ndarray:
         """Plan from this observation and return the steps to execute before the next plan."""
-        return self.act_batch([self], [observation], [instruction])[0]
+        return unwrap(self.act_batch([self], [observation], [instruction])[0])
 
     @classmethod
     def act_batch(cls, policies: Sequence[VidarPolicy], observations: Sequence[Observation],
-                  instructions: Sequence[str]) -> list[np.ndarray]:
-        """act() for several episode streams (served robots) at once: their K candidates in one sampling call."""
+                  instructions: Sequence[str]) -> list[np.ndarray | Exception]:
+        """act() for several episode streams (served robots) at once: their K candidates in one sampling call.
+
+        Each entry is the chunk or the exception of that stream alone (see `policies.base.act_batch`)."""
         plans = cls.plan_batch(policies, [o.images for o in observations], instructions)
-        return [policy.record(plan) for policy, plan in zip(policies, plans)]
+        return [plan if isinstance(plan, Exception) else attempt(policy.record, plan)
+                for policy, plan in zip(policies, plans)]
 
     def record(self, plan: Plan) -> np.ndarray:
         """Keep what `plan` decided (episode info, imagined frames) and return the steps to execute."""
@@ -139,6 +142,8 @@ class VidarPolicy:
     def fork(self) -> VidarPolicy:
         """Another episode stream over the same models (one per robot `vidar serve` answers), keeping no history."""
         clone = copy.copy(self)
+        own = getattr(self.reranker, "fork", None)  # a reranker with per-stream state (vlm's call log) forks too
+        clone.reranker = own() if callable(own) else self.reranker
         clone.history = False
         clone.reset(EpisodeContext("", 0))
         return clone
@@ -169,8 +174,10 @@ class VidarPolicy:
         return np.stack(self._imagined)
 
     def episode_info(self) -> dict[str, Any]:
-        """Per chunk: the chosen candidate, every candidate's score and its terms, and the planning times."""
+        """Per chunk: the chosen candidate, every candidate's score and its terms, and the planning times;
+        `fallbacks`: the rankings the reranker's fallback decided (a detail carrying `fallback`: its reason)."""
         return {"candidates": self.candidates, "mode": self.mode, "execute_frames": self.execute_frames,
+                "fallbacks": sum(any("fallback" in d for d in c["details"]) for c in self.chunks),
                 "chunks": self.chunks}
 
     def extra_videos(self) -> dict[str, tuple[np.ndarray, float]]:
@@ -200,22 +207,40 @@ class VidarPolicy:
     @staticmethod
     @torch.no_grad()
     def plan_batch(policies: Sequence[VidarPolicy], images: Sequence[dict[str, np.ndarray]],
-                   instructions: Sequence[str]) -> list[Plan]:
-        """One plan per policy; policies sharing a pipeline, horizon and K sample in one batched call."""
+                   instructions: Sequence[str]) -> list[Plan | Exception]:
+        """One plan per policy; policies sharing a pipeline, horizon and K sample in one batched call.
+
+        A stream whose frame cannot be built or whose candidates cannot be ranked gets its exception and the
+        others their plans; a failed sampling call is the exception of every stream in it (sampled once)."""
         groups: dict[tuple, list[int]] = {}
         for i, policy in enumerate(policies):
             groups.setdefault((id(policy.pipeline), policy.num_frames, policy.candidates), []).append(i)
-        plans: list[Plan | None] = [None] * len(policies)
+        plans: list[Plan | Exception | None] = [None] * len(policies)
         for rows in groups.values():
+            frames: dict[int, torch.Tensor] = {}
+            for i in rows:
+                frame = attempt(policies[i].observe, images[i])
+                if isinstance(frame, Exception):
+                    plans[i] = frame
+                else:
+                    frames[i] = frame
+            rows = list(frames)
+            if not rows:
+                continue
             lead = policies[rows[0]]
-            observations = torch.stack([policies[i].observe(images[i]) for i in rows])
+            observations = torch.stack([frames[i] for i in rows])
             start = time.perf_counter()
-            videos = lead.pipeline(observations.to(module_device(lead.pipeline.backbone)),
-                                   [build_prompt(policies[i].spec, instructions[i]) for i in rows],
-                                   lead.num_frames, [policies[i].seeds() for i in rows]).float().cpu()
+            try:
+                videos = lead.pipeline(observations.to(module_device(lead.pipeline.backbone)),
+                                       [build_prompt(policies[i].spec, instructions[i]) for i in rows],
+                                       lead.num_frames, [policies[i].seeds() for i in rows]).float().cpu()
+            except Exception as error:  # noqa: BLE001 - no single stream caused it: each one's entry
+                for i in rows:
+                    plans[i] = error
+                continue
             generation = time.perf_counter() - start
             for j, i in enumerate(rows):
-                plans[i] = policies[i].choose(videos[j], observations[j], instructions[i], generation)
+                plans[i] = attempt(policies[i].choose, videos[j], observations[j], instructions[i], generation)
         return plans
 
     def choose(self, videos: torch.Tensor, observation: torch.Tensor, instruction: str, generation: float) -> Plan:

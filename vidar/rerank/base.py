@@ -6,6 +6,11 @@ to the lowest index (the paper's rule). `details` holds, per candidate, the name
 which the policy logs. A reranker that needs the actions of every candidate (e.g. `action`) reads
 `candidates.actions()`: they are decoded once by the policy's inverse dynamics model and reused for the
 chosen candidate.
+
+A reranker that falls back at run time (e.g. `vlm` when its endpoint gives no answer) puts the reason
+under `fallback` in the details; the Vidar policy counts such rankings per episode and the evaluation's
+results.json sums them (`fallbacks`). A reranker with per-stream state (`vlm`'s call log) defines
+`fork()`, called for every robot `vidar serve` answers; others are shared.
 """
 
 from __future__ import annotations

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import base64
 import collections
+import copy
 import logging
 import os
 import re
@@ -93,6 +94,13 @@ class VLMReranker(Reranker):
         """The latest calls (a long-running server keeps only these)."""
         self.fallbacks = 0
         """Rankings the endpoint could not give, decided by `fallback` (counted; details carry the reason)."""
+
+    def fork(self) -> VLMReranker:
+        """The same endpoint for another episode stream (a served robot), with its own call log and count."""
+        clone = copy.copy(self)
+        clone.calls = collections.deque(maxlen=self.calls.maxlen)
+        clone.fallbacks = 0
+        return clone
 
     def rank(self, candidates: Candidates) -> Ranking:
         k = len(candidates)

@@ -34,7 +34,7 @@ from websockets.asyncio.server import Response, ServerConnection, serve
 from websockets.frames import CloseCode
 
 from vidar.errors import ConfigError, VidarError
-from vidar.policies.base import Policy, act_batch, embodiment_of, fork
+from vidar.policies.base import Policy, act_batch, embodiment_of, fork, unwrap
 from vidar.protocol import check_chunk
 from vidar.serve import wire
 from vidar.serve.messages import BadRequest, Request, RequestReader
@@ -43,6 +43,7 @@ log = logging.getLogger(__name__)
 
 HARD_LIMIT_FACTOR = 4  # messages beyond this many times max_message_bytes close the connection (websockets' max_size)
 MAX_QUEUE = 2  # frames websockets buffers per connection: at most MAX_QUEUE x max_size bytes a client can park here
+SHUTDOWN_WAIT_S = 30.0  # how long a stopping server waits for the policy job that is running
 
 
 def is_loopback(host: str) -> bool:
@@ -191,8 +192,20 @@ class PolicyServer:
                 await self._stop.wait()
         finally:
             worker.cancel()
-            self._executor.shutdown(wait=False, cancel_futures=True)
-            self._decoder.shutdown(wait=False, cancel_futures=True)
+            await self._drain_pools()
+
+    async def _drain_pools(self, timeout_s: float = SHUTDOWN_WAIT_S) -> None:
+        """Cancel the queued work of both thread pools and let the running jobs end while the event loop still
+        takes their results (a job finishing after the loop closed raises in its thread); a job running past
+        `timeout_s` is left to end on its own."""
+        def drain() -> None:
+            for pool in (self._executor, self._decoder):
+                pool.shutdown(wait=True, cancel_futures=True)
+
+        try:
+            await asyncio.wait_for(asyncio.get_running_loop().run_in_executor(None, drain), timeout_s)
+        except asyncio.TimeoutError:
+            log.warning("vidar serve: a policy job still runs %.0f s after the stop; not waiting for it", timeout_s)
 
     @property
     def url(self) -> str:
@@ -353,29 +366,24 @@ class PolicyServer:
                     job.future.set_result(reply)
 
     def _act(self, batch: Sequence[Job]) -> list[dict[str, Any] | str]:
-        """Replies for a batch (in the worker thread; new episodes were reset before): act together, then each
-        reply on its own.
+        """Replies for a batch (in the worker thread; new episodes were reset before): act together once, then
+        each reply on its own.
 
-        A chunk that fails its check, or a reply whose `chunk_info()` fails, is an error for that request only.
-        When the policy itself raises for a batch, it cannot say whose request caused it, so each request is
-        acted on alone to find out (the others are still answered).
+        A request the policy failed on alone (its `act_batch` entry is an exception), a chunk that fails its
+        check, or a reply whose `chunk_info()` fails, is an error for that request only; the others are answered
+        from the same call, nothing is acted on twice.
         """
         start = time.perf_counter()
-        try:
-            chunks = act_batch([job.session.policy for job in batch], [job.request.observation for job in batch],
-                               [job.request.instruction for job in batch])
-        except Exception as error:
-            if len(batch) > 1:  # find whose request fails; the others are still answered
-                return [reply for job in batch for reply in self._act([job])]
-            return [self._policy_error(batch[0], error)]
+        outcomes = act_batch([job.session.policy for job in batch], [job.request.observation for job in batch],
+                             [job.request.instruction for job in batch])
         infer_ms = (time.perf_counter() - start) * 1000
         dim = embodiment_of(self.policy).action_dim
         replies: list[dict[str, Any] | str] = []
-        for job, chunk in zip(batch, chunks):
+        for job, outcome in zip(batch, outcomes):
             try:
-                chunk = self.reader.client.actions_from_model(check_chunk(chunk, dim, self.policy_name))
+                chunk = self.reader.client.actions_from_model(check_chunk(unwrap(outcome), dim, self.policy_name))
                 replies.append(self._reply(job, chunk, start, infer_ms, len(batch)))
-            except Exception as error:  # noqa: BLE001 - a bad chunk or chunk_info() fails its reply, not the worker
+            except Exception as error:  # noqa: BLE001 - a failed request fails its reply, not the worker
                 replies.append(self._policy_error(job, error))
         return replies
 

@@ -179,6 +179,7 @@ def summarise(rows: list[dict[str, Any]], errors: list[dict[str, Any]], seeds: l
         "clipped_steps": [r["clipped_steps"] for r in rows],
         "per_episode": rows,
         "errors": errors,
+        "fallbacks": sum(int((r.get("policy") or {}).get("fallbacks", 0)) for r in rows),
         "resumed_episodes": resumed,
         "camera_height": settings["camera"][0],
         "camera_width": settings["camera"][1],

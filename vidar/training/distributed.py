@@ -4,10 +4,15 @@ A strategy key set to `no_split_modules` (FSDP's `auto_wrap_policy`, `activation
 becomes the set of module classes of the model being trained that the model names in its
 `_no_split_modules` (diffusers' and transformers' convention: the transformer blocks, e.g.
 WanTransformerBlock), so FSDP shards and checkpoints whole blocks of any backbone.
+
+`timeout_s` is how long a collective (a gradient all-reduce, a barrier) waits for the other ranks: `auto`
+is PyTorch's default (30 min) plus the longest wait the training's callbacks announce (`wait_budget_s`:
+the simulator evaluation, which rank 0 runs alone under DDP while the others wait at a barrier).
 """
 
 from __future__ import annotations
 
+import datetime
 import importlib.util
 import logging
 from collections.abc import Callable
@@ -15,6 +20,7 @@ from typing import Any, TypeVar
 
 from hydra.utils import instantiate
 from torch import nn
+from torch.distributed.constants import default_pg_timeout
 
 from vidar.errors import ConfigError
 
@@ -37,10 +43,28 @@ def require_strategy(strategy: Any) -> None:
         raise ConfigError('trainer=deepspeed needs DeepSpeed, which is not installed: pip install "vidar[deepspeed]"')
 
 
-def build_strategy(node: dict[str, Any], model: nn.Module | None) -> Any:
-    """Instantiate a strategy node; `no_split_modules` values become the model's block classes."""
+def collective_timeout(value: Any, extra_wait_s: float = 0.0) -> datetime.timedelta:
+    """`timeout_s` (seconds, or `auto`/null: PyTorch's default) plus `extra_wait_s` when auto."""
+    if value in (None, "auto"):
+        return default_pg_timeout + datetime.timedelta(seconds=float(extra_wait_s))
+    try:
+        seconds = float(value)
+    except (TypeError, ValueError):
+        seconds = -1.0
+    if not seconds > 0:
+        raise ConfigError(f"trainer.strategy.timeout_s must be a positive number of seconds or auto, got {value!r}")
+    if seconds < extra_wait_s:
+        log.warning("trainer.strategy.timeout_s=%s is shorter than the %.0f s the callbacks may keep ranks waiting "
+                    "(the simulator evaluation); a rank may time out while rank 0 evaluates", value, extra_wait_s)
+    return datetime.timedelta(seconds=seconds)
+
+
+def build_strategy(node: dict[str, Any], model: nn.Module | None, extra_wait_s: float = 0.0) -> Any:
+    """Instantiate a strategy node; `no_split_modules` values become the model's block classes, `timeout_s` the
+    collectives' timeout (`extra_wait_s`: how long callbacks may keep ranks waiting, added to `auto`)."""
     require_strategy(node)
     node, blocks = dict(node), {}
+    blocks["timeout"] = collective_timeout(node.pop("timeout_s", "auto"), extra_wait_s)
     for key in [k for k, v in node.items() if v == NO_SPLIT_MODULES]:
         del node[key]
         blocks[key] = block_classes(model) if model is not None else set()
