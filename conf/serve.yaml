@@ -26,6 +26,8 @@ max_message_mb: 16            # a larger request gets an error reply; beyond 4x 
 max_requests: null            # stop after this many answered requests (error replies do not count; tests,
                               # benchmarks); null = serve until Ctrl-C or SIGTERM
 idle_timeout_s: 300           # a client that sends nothing for this long is closed and its slot freed; null: never
+max_mb_per_s: 64              # per connection: a client sending more MB a second waits (bursts: 1 s or 1 message
+                              # of max_message_mb); three 480x640 cameras at 10 Hz are 9 MB/s. null: no limit
 
 hydra:
   run:

@@ -1,8 +1,10 @@
 """A third-party plugin package, installed beside vidar, adds a backbone and a reranker with their configs."""
 
 import os
+import re
 import subprocess
 import sys
+import zipfile
 
 import pytest
 import torch
@@ -14,11 +16,30 @@ PLUGIN = ROOT / "plugins" / "vidar-example-plugin"
 
 @pytest.fixture(scope="module")
 def plugin_site(tmp_path_factory):
-    """The example plugin installed (not editable) into its own folder, put on PYTHONPATH by the tests."""
-    site = tmp_path_factory.mktemp("plugin_site")
-    subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
-                    "--target", str(site), str(PLUGIN)], check=True, capture_output=True, timeout=300)
+    """The example plugin built as a wheel (as docs/plugins.md tells a user to) and installed from that wheel
+    into its own folder, put on PYTHONPATH by the tests."""
+    dist, site = tmp_path_factory.mktemp("plugin_dist"), tmp_path_factory.mktemp("plugin_site")
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation",
+                    "--wheel-dir", str(dist), str(PLUGIN)], check=True, capture_output=True, timeout=300)
+    wheel = next(dist.glob("vidar_example_plugin-*.whl"))
+    with zipfile.ZipFile(wheel) as archive:
+        shipped = {name for name in archive.namelist() if name.endswith(".yaml")}
+    configs = {str(p.relative_to(PLUGIN)) for p in PLUGIN.glob("vidar_example_plugin/conf/*/*.yaml")}
+    assert configs and shipped == configs, f"the wheel ships {sorted(shipped)}, the package has {sorted(configs)}"
+    subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target", str(site), str(wheel)],
+                   check=True, capture_output=True, timeout=300)
     return site
+
+
+def test_the_plugin_guide_shows_the_example_plugins_own_files():
+    """docs/plugins.md's pyproject and YAML blocks are the tested example's files, so they cannot drift."""
+    guide = (ROOT / "docs" / "plugins.md").read_text()
+    blocks = re.findall(r"```(?:toml|yaml)\n(.*?)```", guide, flags=re.S)
+    assert (PLUGIN / "pyproject.toml").read_text() in blocks
+    for block in blocks[1:]:
+        first, _, body = block.partition("\n")
+        assert first.startswith("# vidar_example_plugin/conf/"), first
+        assert (PLUGIN / first[2:].strip()).read_text() == body
 
 
 def with_plugin(site):

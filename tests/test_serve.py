@@ -28,7 +28,7 @@ from vidar.policies.base import act_batch, fork
 from vidar.policies.remote import RemoteError, RemotePolicy
 from vidar.serve import wire
 from vidar.serve.messages import RequestReader
-from vidar.serve.server import BackgroundServer, PolicyServer
+from vidar.serve.server import BackgroundServer, ByteBudget, PolicyServer
 from vidar.sim.evaluate import evaluate_policy
 from vidar.sim.experts import expert_joint_trajectory
 
@@ -517,6 +517,42 @@ def test_a_prompt_too_long_and_a_seed_out_of_range_are_bad_requests():
         with pytest.raises(RuntimeError, match=r"episode.seed` must be an integer in \[0, 2147483647\]"):
             client.infer({**observation(), "episode": {"seed": 2**62}})
         assert np.all(client.infer(observation(1.0))["actions"] == 1.0)
+
+
+def test_the_byte_budget_lets_a_burst_through_and_then_holds_to_its_rate():
+    now = [0.0]
+    budget = ByteBudget(rate=1000, burst=2000, clock=lambda: now[0])
+    assert budget.delay(1500) == 0 and budget.delay(500) == 0  # the burst
+    assert budget.delay(1000) == pytest.approx(1.0)             # then 1000 bytes a second
+    now[0] = 3.0                                                 # idle time refills it, up to the burst
+    assert budget.delay(2000) == 0 and budget.delay(100) == pytest.approx(0.1)
+
+
+def test_a_client_over_its_byte_rate_waits_while_another_is_answered_at_once():
+    big = observation(1.0, size=(300, 400))  # three 300x400 frames: 1.08 MB a request
+    size = len(wire.pack(big))
+    with served(EchoPolicy(), max_bytes_per_s=2e6, max_message_bytes=2 * 2**20) as (url, server):
+        flood: dict[str, float] = {}
+
+        def flooder() -> None:
+            client = WebsocketClientPolicy(url)
+            start = time.perf_counter()
+            for _ in range(6):  # 6.5 MB at 2 MB/s after a 2 MiB burst: over 2 s
+                client.infer(big)
+            flood["wall"] = time.perf_counter() - start
+
+        thread = threading.Thread(target=flooder)
+        thread.start()
+        time.sleep(0.5)
+        quiet = WebsocketClientPolicy(url)
+        start = time.perf_counter()
+        assert np.all(quiet.infer(observation(2.0))["actions"] == 2.0)
+        quiet_s = time.perf_counter() - start
+        thread.join(60)
+    assert flood["wall"] >= (6 * size - 2 * 2**20) / 2e6 * 0.9 and server.stats["throttled"] >= 3
+    assert quiet_s < 0.5 and server.stats["answered"] == 7
+    with pytest.raises(ConfigError, match="max_mb_per_s must be a positive number"):
+        PolicyServer(EchoPolicy(), reader(), max_bytes_per_s=0)
 
 
 def test_an_idle_client_is_closed_and_its_slot_freed():

@@ -43,6 +43,7 @@ def serve(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         policy, reader, host=str(cfg.host), port=int(cfg.port), api_key=api_key, max_batch=int(cfg.max_batch),
         max_message_bytes=int(float(cfg.max_message_mb) * 2**20), max_clients=int(cfg.max_clients),
         max_requests=cfg.get("max_requests"), policy_name=name, idle_timeout_s=cfg.get("idle_timeout_s", 300),
+        max_bytes_per_s=None if cfg.get("max_mb_per_s") is None else float(cfg.max_mb_per_s) * 1e6,
     )
     secured = "API key required" if api_key else "no API key (loopback only)"
     try:

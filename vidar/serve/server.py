@@ -63,6 +63,25 @@ def require_api_key(host: str, api_key: str | None, env_name: str = "VIDAR_API_K
                           "(the clients send it as 'Authorization: Api-Key <key>'), or bind host=127.0.0.1")
 
 
+class ByteBudget:
+    """A connection's byte-rate budget (a token bucket): `rate` bytes a second, bursts of up to `burst` bytes.
+
+    `delay(n)` spends n bytes and says how long to wait before the message is read: while the handler waits,
+    websockets reads at most its queue ahead and TCP holds the client back, so one client sending valid,
+    maximal messages as fast as it can cannot take the cores from the others.
+    """
+
+    def __init__(self, rate: float, burst: float, clock: Callable[[], float] = time.monotonic) -> None:
+        self.rate, self.burst, self.clock = float(rate), float(burst), clock
+        self.tokens, self.at = self.burst, clock()
+
+    def delay(self, size: int) -> float:
+        now = self.clock()
+        self.tokens = min(self.burst, self.tokens + (now - self.at) * self.rate) - size
+        self.at = now
+        return 0.0 if self.tokens >= 0 else -self.tokens / self.rate
+
+
 @dataclass
 class Session:
     """One connected robot: its own copy of the policy and where its episode stands."""
@@ -72,6 +91,7 @@ class Session:
     started: bool = False
     requests: int = 0
     prev_total_ms: float | None = None
+    budget: ByteBudget | None = None
 
 
 @dataclass
@@ -102,10 +122,13 @@ class PolicyServer:
         max_requests: int | None = None,
         policy_name: str = "policy",
         idle_timeout_s: float | None = 300.0,
+        max_bytes_per_s: float | None = 64e6,
     ) -> None:
         require_api_key(host, api_key)
         if idle_timeout_s is not None and not float(idle_timeout_s) > 0:
             raise ConfigError(f"serve.idle_timeout_s must be a positive number of seconds or null, got {idle_timeout_s}")
+        if max_bytes_per_s is not None and not float(max_bytes_per_s) > 0:
+            raise ConfigError(f"serve.max_mb_per_s must be a positive number or null, got {max_bytes_per_s / 1e6:g}")
         if int(max_batch) < 1 or int(max_clients) < 1 or int(max_message_bytes) < 1024:
             raise ConfigError("serve.max_batch and serve.max_clients must be positive and serve.max_message_mb at "
                               f"least 0.001, got {max_batch}, {max_clients}, {max_message_bytes / 2**20:.4f}")
@@ -123,8 +146,9 @@ class PolicyServer:
         self.max_requests = None if max_requests is None else int(max_requests)
         self.policy_name = policy_name
         self.idle_timeout_s = None if idle_timeout_s is None else float(idle_timeout_s)
+        self.max_bytes_per_s = None if max_bytes_per_s is None else float(max_bytes_per_s)
         self.stats = {"connections": 0, "refused": 0, "requests": 0, "answered": 0, "errors": 0, "batches": 0,
-                      "batched_requests": 0, "dropped": 0, "idle_closed": 0}
+                      "batched_requests": 0, "dropped": 0, "idle_closed": 0, "throttled": 0}
         self._numbers = itertools.count()
         self._sessions: set[int] = set()
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -252,7 +276,9 @@ class PolicyServer:
                                    f"the server already serves {self.max_clients} clients (serve.max_clients)")
             return
         policy = await self._loop.run_in_executor(self._decoder, fork, self.policy)  # a deep copy can take a while
-        session = Session(next(self._numbers), policy)
+        budget = None if self.max_bytes_per_s is None else ByteBudget(  # a burst: a second's worth, or one
+            self.max_bytes_per_s, max(self.max_bytes_per_s, self.max_message_bytes))  # message of the largest size
+        session = Session(next(self._numbers), policy, budget=budget)
         self._sessions.add(session.number)
         self.stats["connections"] += 1
         log.info("vidar serve: client %d connected from %s", session.number, connection.remote_address)
@@ -268,6 +294,10 @@ class PolicyServer:
                     await connection.close(CloseCode.GOING_AWAY, f"idle for {self.idle_timeout_s:g} s "
                                                                  "(serve.idle_timeout_s); reconnect to go on")
                     break
+                wait = session.budget.delay(len(message)) if session.budget is not None else 0.0
+                if wait > 0:  # over its byte rate: not read until its budget allows
+                    self.stats["throttled"] += 1
+                    await asyncio.sleep(wait)
                 reply = await self._answer(session, message, connection)
                 if reply is None:
                     break
