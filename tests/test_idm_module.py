@@ -153,3 +153,31 @@ def test_predict_step_gives_real_unit_actions() -> None:
     torch.testing.assert_close(from_dict, module.model.predict(frames))
     loader = DataLoader([frames[0], frames[1]], batch_size=2)
     assert module.predict_step(next(iter(loader)), 0).shape == (2, 14)
+
+
+def test_an_idm_breaking_its_output_contract_is_named_in_training_and_at_inference() -> None:
+    from vidar import registry
+    from vidar.errors import PluginError
+    from vidar.idm.base import IDMOutput
+
+    class Short(ResNetIDM):  # one action too few
+        def forward(self, frames):
+            return IDMOutput(super().forward(frames).actions[:, :-1])
+
+    class Exploding(ResNetIDM):
+        def forward(self, frames):
+            return IDMOutput(super().forward(frames).actions * float("inf"))
+
+    short = Short(depth=18)
+    short.plugin_entry = registry.get_entry("idm", "resnet")
+    module = IDMModule(short, lr=1e-3)
+    module.model.normalizer.fit(torch.rand(8, 14))
+    batch = {"frame": torch.rand(2, 3, H, W) * 2 - 1, "action": torch.rand(2, 14)}
+    with pytest.raises(PluginError, match=r"idm 'resnet' from distribution 'vidar'.*shape \(2, 13\).*\[2, 14\]"):
+        module.training_step(batch, 0)  # not a loss broadcast over the wrong shape
+    with pytest.raises(PluginError, match="shape"):
+        short.predict(batch["frame"])
+    exploding = Exploding(depth=18)
+    exploding.normalizer.fit(torch.rand(8, 14))
+    with pytest.raises(PluginError, match="idm Exploding: forward\\(\\) returned NaN or infinite actions"):
+        exploding.predict(batch["frame"])

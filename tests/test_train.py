@@ -286,3 +286,19 @@ def test_a_run_whose_video_stage_cannot_load_stops_before_any_stage_trains(compo
     (missing / "vae").mkdir(parents=True)
     with pytest.raises(ConfigError, match="lacks transformer/, text_encoder/, tokenizer/"):
         train(cfg, tmp_path / "run")
+
+
+def test_a_run_that_renders_without_a_working_gl_stops_before_any_stage_trains(tmp_path):
+    """MuJoCo refuses a bad MUJOCO_GL on import: the run stops in seconds, naming the fix, before the IDM trains."""
+    import os
+    import subprocess
+    import sys
+
+    from conftest import TINY
+
+    env = {**os.environ, "MUJOCO_GL": "nonsense", "HYDRA_FULL_ERROR": "0"}
+    result = subprocess.run([sys.executable, "-m", "vidar", "train", *TINY, "callbacks=sim_eval",
+                             f"hydra.run.dir={tmp_path}"], capture_output=True, text=True, env=env, timeout=300)
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert "renders in the MuJoCo simulator" in result.stderr and "MUJOCO_GL" in result.stderr
+    assert not (tmp_path / "idm").exists()

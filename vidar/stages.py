@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -114,7 +115,9 @@ def checkpoint_weights(path: Path, module: torch.nn.Module) -> dict[str, torch.T
         from torch.distributed.checkpoint import FileSystemReader, load
 
         state = {"model": {k: v.detach().clone() for k, v in module.state_dict().items()}}
-        load(state, storage_reader=FileSystemReader(str(path)), no_dist=True)
+        with warnings.catch_warnings():  # "assuming the intent is to load in a single process": it is
+            warnings.filterwarnings("ignore", message=".*load in a single process")
+            load(state, storage_reader=FileSystemReader(str(path)), no_dist=True)
         return state["model"]
     found = sorted(path.glob("*/mp_rank_00_model_states.pt"))
     if not found:

@@ -182,10 +182,30 @@ def for_embodiment(cfg: DictConfig, spec: EmbodimentSpec) -> None:
             del cfg.stage["pretrain"]
 
 
+def needs_simulator(cfg: DictConfig) -> bool:
+    """Whether the run renders in the MuJoCo simulator: its evaluation callback, or data it must collect first."""
+    if (cfg.get("callbacks") or {}).get("aloha_eval") is not None:
+        return True
+    sources = [cfg.data, *(cfg.data.get("mixture") or []), *(cfg.data.get("idm_eval") or {}).values()]
+    return any((s.get("generate") or {}).get("kind") == "sim" and not Path(str(s.root)).expanduser().is_dir()
+               for s in sources if s.get("root") is not None)
+
+
+def require_simulator() -> None:
+    """A ConfigError saying how to fix it when MuJoCo cannot be imported or cannot render offscreen."""
+    try:
+        from vidar.sim.env import check_rendering
+    except (ImportError, RuntimeError) as err:  # mujoco refuses a bad MUJOCO_GL on import
+        raise ConfigError(f"this run renders in the MuJoCo simulator, which cannot be imported ({err}); set MUJOCO_GL"
+                          "=egl or osmesa, or drop the simulator evaluation (callbacks=default)") from err
+    check_rendering()
+
+
 def preflight(cfg: DictConfig) -> None:
     """Check what every stage of the run needs before the first starts, so a run that cannot finish stops in
-    seconds with the error it would reach later: the backbone's weights folder and its parts (without
-    loading them), and each pre-training source's folder (or how to make it)."""
+    seconds with the error it would reach later: the backbone's weights folder and its parts (without loading
+    them), and each pre-training source's folder (or how to make it). The simulator is tried once the config
+    fits the embodiment (`needs_simulator`)."""
     if cfg.target not in ("video", "all"):
         return
     from vidar import registry
@@ -212,8 +232,10 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     run_dir.mkdir(parents=True, exist_ok=True)
     preflight(cfg)  # before any data is collected or any stage trains
-    spec = target_embodiment(cfg.data)
+    spec = target_embodiment(cfg.data)  # collects the target's episodes first when they are missing
     for_embodiment(cfg, spec)
+    if needs_simulator(cfg):  # once the config fits the embodiment: a robot the simulator does not run needs none
+        require_simulator()
     if rank_zero_only.rank == 0:  # written first, so a run still training can be generated from and evaluated
         OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=False)
         write_json(run_dir / EMBODIMENT_RECORD, spec.to_dict())

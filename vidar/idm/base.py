@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from vidar.errors import ConfigError, DataError
+from vidar.errors import ConfigError, DataError, PluginError
 from vidar.idm.normalization import ActionNormalizer
 
 #: inference precisions of `InverseDynamics.predict`
@@ -55,6 +55,25 @@ class InverseDynamics(nn.Module, ABC):
     def forward(self, frames: Tensor) -> IDMOutput:
         """Frames [B,3,H,W] in [-1,1] -> IDMOutput with normalised actions [B, action_dim]."""
 
+    def checked(self, frames: Tensor, finite: bool = False) -> IDMOutput:
+        """`self(frames)` held to the contract: an IDMOutput with actions [B, action_dim] (finite too, with
+        `finite`); a violation is a PluginError naming the IDM and its distribution, not a broadcast loss or
+        an IndexError later."""
+        output = self(frames)
+        entry = getattr(self, "plugin_entry", None)
+        who = (f"idm '{entry.name}' from distribution '{entry.distribution}'" if entry is not None
+               else f"idm {type(self).__name__}")
+        if not isinstance(output, IDMOutput):
+            raise PluginError(f"{who}: forward() returned a {type(output).__name__}, not a vidar.idm.base.IDMOutput")
+        expected = (frames.shape[0], self.action_dim)
+        if not isinstance(output.actions, Tensor) or tuple(output.actions.shape) != expected:
+            got = tuple(output.actions.shape) if isinstance(output.actions, Tensor) else type(output.actions).__name__
+            raise PluginError(f"{who}: forward() returned actions of shape {got} for {frames.shape[0]} frames; "
+                              f"it must return [batch, action_dim] = {list(expected)}")
+        if finite and not torch.isfinite(output.actions).all():
+            raise PluginError(f"{who}: forward() returned NaN or infinite actions")
+        return output
+
     def loss(self, output: IDMOutput, target_actions: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         """Scalar training loss against real-unit target actions [B, A], and its named terms."""
         target = self.normalizer.normalize(target_actions.to(output.actions.dtype))
@@ -84,7 +103,7 @@ class InverseDynamics(nn.Module, ABC):
         try:
             frames = frames.contiguous(memory_format=torch.channels_last)
             with torch.autocast(frames.device.type, dtype=torch.bfloat16, enabled=bf16):
-                output = self(frames)
+                output = self.checked(frames, finite=True)
             return IDMOutput(actions=self.normalizer.denormalize(output.actions.float()),
                              aux={k: v.float() for k, v in output.aux.items()})
         finally:

@@ -64,7 +64,7 @@ class IDMModule(L.LightningModule):
 
     def forward(self, frames: Tensor) -> IDMOutput:
         """The model's output (normalised actions and auxiliary tensors) for frames [B,3,H,W]."""
-        return self.model(frames)
+        return self.model.checked(frames)
 
     def on_fit_start(self) -> None:
         """Fit the action normaliser on the training actions unless it is fitted or was loaded."""
@@ -90,7 +90,7 @@ class IDMModule(L.LightningModule):
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         """Loss of one batch; a NaN or infinite loss stops training with a TrainingError."""
         frames, actions = batch["frame"], batch["action"]
-        loss, terms = self.model.loss(self.model(frames), actions)
+        loss, terms = self.model.loss(self.model.checked(frames), actions)
         require_finite_loss(loss, self.global_step, "IDM")
         size = frames.shape[0]
         self.log("idm/train_loss", loss, prog_bar=True, batch_size=size)
@@ -105,7 +105,7 @@ class IDMModule(L.LightningModule):
         `val_names`, e.g. `unseen_background`) log `idm/<name>_*`.
         """
         frames, actions = batch["frame"], batch["action"]
-        output = self.model(frames)
+        output = self.model.checked(frames)
         loss, _ = self.model.loss(output, actions)
         pred = self.model.normalizer.denormalize(output.actions)
         metrics = action_metrics(pred, actions.to(pred.dtype), self.gripper_indices, tolerances=self.tolerances)
@@ -138,7 +138,7 @@ class IDMModule(L.LightningModule):
     def predict_step(self, batch: dict[str, Tensor] | Tensor, batch_idx: int) -> Tensor:
         """Real-unit actions [B, A] for a batch dict (its `frame`) or a frame tensor."""
         frames = batch["frame"] if isinstance(batch, dict) else batch
-        return self.model.normalizer.denormalize(self.model(frames).actions)
+        return self.model.normalizer.denormalize(self.model.checked(frames).actions)
 
     def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None) -> None:
         clip_gradients(self, optimizer, gradient_clip_val, gradient_clip_algorithm)

@@ -280,10 +280,7 @@ class AlohaSim(_RewardTracking):
             try:
                 self._renderers[key] = mujoco.Renderer(m, height=height, width=width)
             except mujoco.FatalError as err:
-                raise ConfigError(
-                    f"cannot open an offscreen GL context for rendering ({err}; MUJOCO_GL="
-                    f"{os.environ.get('MUJOCO_GL')!r}); set MUJOCO_GL=egl (or osmesa) before mujoco is first imported"
-                ) from err
+                raise gl_error(err) from err
             finally:
                 quality.shadowsize = saved
         return self._renderers[key]
@@ -293,6 +290,23 @@ class AlohaSim(_RewardTracking):
         for renderer in self._renderers.values():
             renderer.close()
         self._renderers.clear()
+
+
+def gl_error(err: Exception) -> ConfigError:
+    """What to do when no offscreen GL context opens."""
+    return ConfigError(f"cannot open an offscreen GL context for rendering ({err}; MUJOCO_GL="
+                       f"{os.environ.get('MUJOCO_GL')!r}); set MUJOCO_GL=egl (or osmesa) before mujoco is first "
+                       "imported, and install that GL library (libegl1, or libosmesa6)")
+
+
+def check_rendering() -> None:
+    """Open and free a tiny offscreen GL context: the error now rather than at a run's first render."""
+    try:
+        context = mujoco.GLContext(8, 8)
+        context.make_current()
+        context.free()
+    except Exception as err:  # noqa: BLE001 - mujoco raises FatalError or RuntimeError by backend
+        raise gl_error(err) from err
 
 
 def _action_bounds(m: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
