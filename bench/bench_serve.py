@@ -165,7 +165,7 @@ def map_bomb() -> bytes:
 
 def largest_accepted() -> bytes:
     """A request just under the server's 16 MiB limit: three 1300x1300 RGB images, a state and a prompt."""
-    from vidar.serve import wire
+    from vidar import wire
 
     image = np.random.default_rng(0).integers(0, 255, (1300, 1300, 3), dtype=np.uint8)
     return wire.pack({"images": {c: image for c in ("cam_high", "cam_left_wrist", "cam_right_wrist")},

@@ -19,7 +19,7 @@ split (ROOT/replay/<run>_<split>, one printed `python -m vidar eval` each), tabl
 
   python bench/idm_regime.py --root /work/exp/idm_regime --only none --replay resnet_72x64,midm_72x64
 
-Every validation of one run so far (accuracy, L1 and mask coverage per split, as in docs/results.md):
+Every validation of one run so far (accuracy, L1 and mask coverage per split, as in docs/results/idm.md):
 
   python bench/idm_regime.py --root /work/exp/idm_regime --history resnet_72x64
 

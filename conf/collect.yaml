@@ -1,4 +1,8 @@
 # python -m vidar collect: record scripted demonstrations in the simulator as ACT-layout HDF5 episodes.
+defaults:
+  - hydra/vidar: plain
+  - _self_
+
 task: transfer_cube        # transfer_cube | insertion
 episodes: 50               # successful episodes to keep (failed expert seeds are skipped)
 out: data/${task}          # episode_0000.hdf5 ... and collect.json; rerun to resume
@@ -12,13 +16,9 @@ max_attempts: 10           # stop after this many failed seeds in a row
 progress: true
 
 hydra:
-  run:
-    dir: outputs/collect/${now:%Y-%m-%d_%H-%M-%S}
   job:
     name: collect
-    chdir: false
   help:
-    app_name: vidar collect
     header: |
       vidar collect: record scripted expert demonstrations in the MuJoCo ALOHA simulator into out=DIR
       (one ACT-layout HDF5 file per successful episode, plus collect.json). Rerun to resume.
@@ -26,8 +26,3 @@ hydra:
       Examples:
         python -m vidar collect task=transfer_cube episodes=50 out=data/transfer_cube
         python -m vidar collect task=insertion split=randomized out=data/insertion_rand
-    template: |
-      ${hydra.help.header}
-      == Config ==
-      $CONFIG
-      ${hydra.help.footer}

@@ -1,6 +1,10 @@
 # python -m vidar convert src=DIR out=DIR: episodes between ACT's HDF5 layout and LeRobot's dataset format,
 # both ways (HDF5 -> LeRobot v3.0; LeRobot v2.0 / v2.1 / v3.0 -> HDF5). `out` must be new (or empty): the
 # dataset is built beside it and renamed into place when complete, so nothing half-written is left.
+defaults:
+  - hydra/vidar: plain
+  - _self_
+
 src: ???            # an ACT HDF5 folder (*.hdf5) or a local LeRobot dataset (meta/info.json)
 out: ???            # the new dataset folder
 to: null            # lerobot | hdf5; null = the other format than src's
@@ -17,8 +21,5 @@ lerobot:            # writing LeRobot v3.0, with LeRobot's own defaults
   video_files_size_in_mb: 200
 
 hydra:
-  run:
-    dir: outputs/convert/${now:%Y-%m-%d_%H-%M-%S}
   job:
     name: convert
-    chdir: false

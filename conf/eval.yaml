@@ -1,5 +1,6 @@
 # python -m vidar eval: roll a policy out in the MuJoCo ALOHA simulator on fixed seeds.
 defaults:
+  - hydra/vidar: command
   - policy: scripted
   - reranker: heuristic    # what policy=vidar ranks its K candidates with (heuristic | action | none | clip | vlm)
   - _self_
@@ -19,16 +20,9 @@ video_view: all            # all (three views aggregated) | top
 progress: true
 
 hydra:
-  run:
-    dir: outputs/eval/${now:%Y-%m-%d_%H-%M-%S}
-  sweep:
-    dir: multirun/eval/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}
   job:
     name: eval
-    chdir: false
   help:
-    app_name: vidar eval
     header: |
       vidar eval: run a policy (policy=scripted|replay|vidar) in the MuJoCo ALOHA simulator on seeds seed, seed+1, ...
       and write results.json (success rate, reward-stage rates) and mp4 rollouts into the run folder.
@@ -37,10 +31,3 @@ hydra:
         python -m vidar eval policy=scripted task=transfer_cube episodes=10
         python -m vidar eval policy=replay policy.run=outputs/train/<date> task=insertion split=randomized
         python -m vidar eval policy=vidar policy.run=outputs/train/<date> reranker=action policy.candidates=4
-    template: |
-      ${hydra.help.header}
-      == Config groups (choose with group=option) ==
-      $APP_CONFIG_GROUPS
-      == Config ==
-      $CONFIG
-      ${hydra.help.footer}

@@ -1,5 +1,6 @@
 # python -m vidar generate run=RUN_DIR: imagine videos with a trained run's video model.
 defaults:
+  - hydra/vidar: command
   - reranker: heuristic   # scores the K candidates (generate.json: scores, chosen); none: no ranking
   - _self_
 
@@ -20,19 +21,10 @@ idm_run: null        # the run whose IDM decodes candidates for reranker=action;
 pretrained: null     # the run's backbone.pretrained, when its weights folder moved
 device: auto
 hydra:
-  run:
-    dir: outputs/generate/${now:%Y-%m-%d_%H-%M-%S}
   job:
     name: generate
-    chdir: false
   help:
-    app_name: vidar generate
     header: |
       vidar generate: imagine K future videos from an episode's first observation with a trained run.
     footer: |
       Example: python -m vidar generate run=outputs/train/2026-12-11_10-00-00 samples=3
-    template: |
-      ${hydra.help.header}
-      == Config ==
-      $CONFIG
-      ${hydra.help.footer}

@@ -1,6 +1,7 @@
 # python -m vidar serve policy=vidar policy.run=RUN: a policy behind openpi's websocket + msgpack protocol,
 # so a robot's computer (openpi-client's WebsocketClientPolicy, or `eval policy=remote`) asks it for actions.
 defaults:
+  - hydra/vidar: command
   - policy: scripted
   - reranker: heuristic       # what policy=vidar ranks its K candidates with
   - _self_
@@ -30,13 +31,9 @@ max_mb_per_s: 64              # per connection: a client sending more MB a secon
                               # of max_message_mb); three 480x640 cameras at 10 Hz are 9 MB/s. null: no limit
 
 hydra:
-  run:
-    dir: outputs/serve/${now:%Y-%m-%d_%H-%M-%S}
   job:
     name: serve
-    chdir: false
   help:
-    app_name: vidar serve
     header: |
       vidar serve: answer robots (openpi-client's WebsocketClientPolicy, or `vidar eval policy=remote`) over
       websockets + msgpack with a policy's action chunks. GET /healthz tells whether the server is up.
@@ -45,10 +42,3 @@ hydra:
         python -m vidar serve policy=vidar policy.run=outputs/train/<date> reranker=action
         VIDAR_API_KEY=... python -m vidar serve host=0.0.0.0 port=8000 policy=vidar policy.run=RUN max_batch=4
         python -m vidar eval policy=remote policy.url=ws://GPU_HOST:8000   # on the robot's computer
-    template: |
-      ${hydra.help.header}
-      == Config groups (choose with group=option) ==
-      $APP_CONFIG_GROUPS
-      == Config ==
-      $CONFIG
-      ${hydra.help.footer}

@@ -1,5 +1,6 @@
 # python -m vidar train [overrides]: train the video model G and/or the inverse dynamics model I.
 defaults:
+  - hydra/vidar: command
   - backbone: tiny_dit
   - idm: resnet
   - reranker: heuristic
@@ -34,16 +35,9 @@ hydra:
   callbacks:
     idm_summary:     # a multirun that trains IDMs ends with idm_summary.{csv,md,png} in its sweep folder
       _target_: vidar.idm.sweep.IDMSweepSummary
-  run:
-    dir: outputs/train/${now:%Y-%m-%d_%H-%M-%S}
-  sweep:
-    dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}
   job:
     name: train
-    chdir: false
   help:
-    app_name: vidar train
     header: |
       vidar train: train the video model (target=video), the inverse dynamics model (target=idm) or both
       (target=all, the default), stage by stage (stage=[pretrain,finetune]). Rerun with the same
@@ -53,10 +47,3 @@ hydra:
         python -m vidar train                                   # embedded default, no downloads
         python -m vidar train target=video trainer.max_steps=50 stage=[finetune]
         python -m vidar train -m video.timestep_shift=1,3       # one run per value
-    template: |
-      ${hydra.help.header}
-      == Config groups (choose with group=option) ==
-      $APP_CONFIG_GROUPS
-      == Config ==
-      $CONFIG
-      ${hydra.help.footer}

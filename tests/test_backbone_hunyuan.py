@@ -8,6 +8,7 @@ from vidar.backbones.base import TextCondition
 from vidar.backbones.diffusers_common import load_diffusers_model
 from vidar.backbones.hunyuan import PROMPT_TEMPLATE, HunyuanBackbone
 from vidar.errors import ConfigError
+from vidar.backbones import diffusers_time
 from vidar.video import flow
 from vidar.video.module import VideoDiffusionModule
 
@@ -69,7 +70,7 @@ def test_one_adapter_step_equals_a_diffusers_scheduler_step_on_the_raw_model_out
     scheduler.set_timesteps(6)
     i = 2
     sigma, sigma_next = scheduler.sigmas[i], scheduler.sigmas[i + 1]
-    t, t_next = flow.from_diffusers_sigma(sigma), flow.from_diffusers_sigma(sigma_next)
+    t, t_next = diffusers_time.from_diffusers_sigma(sigma), diffusers_time.from_diffusers_sigma(sigma_next)
     x = torch.randn(1, 16, 3, 4, 2, generator=torch.Generator().manual_seed(1))
     text = tiny.encode_text(["pick up the cube"])
     times = torch.tensor([[1.0, float(t), float(t)]])

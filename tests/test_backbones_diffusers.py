@@ -89,6 +89,46 @@ def test_bf16_keeps_float32_master_weights_and_timesteps_so_a_small_step_changes
     assert moved and sum(moved) / len(moved) > 0.9  # a 2e-5 step moves float32 weights; in bf16 it rounds away
 
 
+def test_a_hub_id_is_fetched_into_the_cache_with_only_the_parts_vidar_loads(tmp_path, monkeypatch):
+    import huggingface_hub
+
+    from vidar.backbones.diffusers_common import check_local_parts
+
+    snapshot = tmp_path / "hub" / "snapshot"
+    for name in ("transformer", "vae"):
+        (snapshot / name).mkdir(parents=True)
+    asked = []
+
+    def download(repo_id, allow_patterns=None, **kwargs):
+        asked.append((repo_id, sorted(allow_patterns)))
+        return str(snapshot)
+
+    monkeypatch.setattr(huggingface_hub, "snapshot_download", download)
+    layout = lambda folder: f"see the layout for {folder}"  # noqa: E731
+    monkeypatch.chdir(tmp_path)  # no local folder of that name
+    assert check_local_parts("Org/Model-1.0", ["transformer", "vae"], "backbone=x", layout) == snapshot
+    assert asked == [("Org/Model-1.0", ["model_index.json", "transformer/*", "vae/*"])]
+    with pytest.raises(ConfigError, match="weights folder .*snapshot lacks tokenizer/"):
+        check_local_parts("Org/Model-1.0", ["transformer", "tokenizer"], "backbone=x", layout)
+    (tmp_path / "Org" / "Model-1.0" / "transformer").mkdir(parents=True)  # a local folder of that path wins
+    with pytest.raises(ConfigError, match="Org/Model-1.0 lacks vae/"):
+        check_local_parts("Org/Model-1.0", ["transformer", "vae"], "backbone=x", layout)
+    assert len(asked) == 2
+
+
+def test_a_hub_id_offline_says_how_to_get_a_local_folder(tmp_path, monkeypatch):
+    from huggingface_hub import constants
+
+    from vidar.backbones.diffusers_common import check_local_parts
+
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)  # read when called: no network is tried
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "empty_cache"))
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ConfigError, match=r"neither a local folder nor a model the hub gives .*hf download "
+                                          r"Wan-AI/Wan2.2-TI2V-5B-Diffusers --local-dir DIR"):
+        check_local_parts("Wan-AI/Wan2.2-TI2V-5B-Diffusers", ["transformer"], "backbone=wan22", str)
+
+
 @pytest.mark.parametrize("name", ADAPTERS)
 def test_a_local_weights_folder_trains_generates_exports_and_reloads_through_the_real_preset(name, run_cli, tmp_path):
     from conftest import TINY_DATA

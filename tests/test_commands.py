@@ -65,9 +65,24 @@ def readme_commands() -> list[str]:
 
 def test_readme_quick_start_has_two_commands_and_ci_runs_the_test_one_verbatim():
     commands = readme_commands()
-    assert commands == ["pip install -e . && python -m vidar train",
-                        'pip install -e ".[test]" && pip install --no-deps "openpi-client==0.1.2" && python -m pytest']
+    assert commands == ["pip install -e . -c constraints.txt && python -m vidar train",
+                        'pip install -e ".[test]" -c constraints.txt && pip install --no-deps "openpi-client==0.1.2" '
+                        "&& python -m pytest"]
     assert commands[1] in (ROOT / ".ci" / "run").read_text().splitlines()
+
+
+def test_the_package_declares_ranges_and_the_tested_pins_live_in_the_constraints_file():
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
+
+    dependencies = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    torch_deps = [d for d in dependencies if re.match(r"torch(vision)?\b", d)]
+    assert len(torch_deps) == 2 and not any("==" in d for d in torch_deps), torch_deps  # users bring their own build
+    pins = dict(line.split("==") for line in (ROOT / "constraints.txt").read_text().splitlines()
+                if line and not line.startswith("#"))
+    assert pins["torch"] == "2.14.1" and pins["torchvision"] == "0.29.1"
+    from importlib.metadata import version
+
+    assert version("torch").split("+")[0] == pins["torch"]  # the suite runs with the pinned versions
 
 
 def test_the_wheel_ships_the_configs_and_the_hydra_plugin(tmp_path):

@@ -13,7 +13,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from vidar import builders
+from vidar import builders, stages
 from vidar.errors import ConfigError
 from vidar.paths import config_dir
 from vidar.training.distributed import build_strategy
@@ -263,13 +263,13 @@ def test_ddp_collectives_wait_as_long_as_the_simulator_evaluation_may_take(compo
 
     cfg = compose_config("trainer=ddp", "trainer.accelerator=cpu", "trainer.devices=2", "callbacks=sim_eval",
                          "callbacks.aloha_eval.episodes=3", "callbacks.aloha_eval.episode_budget_s=600")
-    trainer = builders.build_trainer(cfg, tmp_path / "stage", max_steps=2)
+    trainer = stages.build_trainer(cfg, tmp_path / "stage", max_steps=2)
     assert trainer.strategy._timeout == datetime.timedelta(minutes=30) + datetime.timedelta(seconds=3 * 600)
     cfg.trainer.strategy.timeout_s = 120
-    assert builders.build_trainer(cfg, tmp_path / "stage", max_steps=2).strategy._timeout.total_seconds() == 120
+    assert stages.build_trainer(cfg, tmp_path / "stage", max_steps=2).strategy._timeout.total_seconds() == 120
     cfg.trainer.strategy.timeout_s = "soon"
     with pytest.raises(ConfigError, match="timeout_s must be a positive number"):
-        builders.build_trainer(cfg, tmp_path / "stage", max_steps=2)
+        stages.build_trainer(cfg, tmp_path / "stage", max_steps=2)
 
 
 def test_under_ddp_rank_zero_evaluates_and_every_rank_meets_at_the_barrier(tmp_path):

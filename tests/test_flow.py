@@ -5,6 +5,7 @@ import torch
 from diffusers import FlowMatchEulerDiscreteScheduler
 
 from vidar.errors import ConfigError
+from vidar.backbones import diffusers_time
 from vidar.video import flow
 
 
@@ -83,10 +84,10 @@ def test_one_euler_step_equals_diffusers_flow_match_scheduler_step():
     i = 3
     sigma, sigma_next = scheduler.sigmas[i], scheduler.sigmas[i + 1]
     theirs = scheduler.step(model_output, scheduler.timesteps[i], sample).prev_sample
-    t, t_next = flow.from_diffusers_sigma(sigma), flow.from_diffusers_sigma(sigma_next)
-    ours = flow.euler_step(sample, flow.from_diffusers_velocity(model_output), t, t_next)
+    t, t_next = diffusers_time.from_diffusers_sigma(sigma), diffusers_time.from_diffusers_sigma(sigma_next)
+    ours = flow.euler_step(sample, diffusers_time.from_diffusers_velocity(model_output), t, t_next)
     torch.testing.assert_close(ours, theirs)
-    torch.testing.assert_close(flow.to_diffusers_timestep(t), scheduler.timesteps[i].float(), atol=1e-3, rtol=0)
+    torch.testing.assert_close(diffusers_time.to_diffusers_timestep(t), scheduler.timesteps[i].float(), atol=1e-3, rtol=0)
 
 
 def test_classifier_free_guidance_scale_one_is_the_conditional_velocity():

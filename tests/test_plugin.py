@@ -102,3 +102,20 @@ def test_a_third_party_policy_is_listed_and_evaluated_by_name(run_cli, plugin_si
                      "progress=false", f"hydra.run.dir={tmp_path}", env=with_plugin(plugin_site))
     assert result.returncode == 0, result.stderr[-3000:]
     assert "hold on transfer_cube/clean: success rate 0.00" in result.stdout
+
+
+def test_a_plugin_episode_generator_makes_a_missing_source_and_an_unknown_kind_names_the_known_ones(plugin_site,
+                                                                                                     tmp_path):
+    code = ("import sys; from pathlib import Path; from vidar.data.sources import generate_source; "
+            "from vidar.data.formats import open_episodes; root = Path(sys.argv[1]); "
+            "generate_source(root, {'kind': 'so101_noise', 'episodes': 2, 'steps': 6}); "
+            "eps = open_episodes(root); print(len(eps), eps[0].embodiment().name, eps[0].read().action.shape)")
+    result = subprocess.run([sys.executable, "-c", code, str(tmp_path / "noise")], capture_output=True, text=True,
+                            timeout=120, env={**os.environ, **with_plugin(plugin_site)})
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.split() == ["2", "so101", "(6,", "6)"]
+    from vidar.data.sources import generate_source
+    from vidar.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"generate.kind='nope' is not one of .*sim.*synthetic"):
+        generate_source(tmp_path / "other", {"kind": "nope"})

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-import lightning as L  # noqa: F401  (first: triton before MuJoCo's GL, see vidar/commands/evaluate.py)
+import lightning as L  # noqa: F401  (first: triton before MuJoCo's GL, see vidar/sim/__init__.py)
 import numpy as np
 import pytest
 import torch
@@ -140,3 +140,24 @@ def test_generate_ranks_its_candidates_and_eval_names_a_missing_idm(run_cli, tin
     missing = run_cli("eval", "policy=vidar", f"policy.run={tiny_run}", f"policy.idm_run={tmp_path}", "episodes=1",
                       f"hydra.run.dir={tmp_path / 'e'}")
     assert missing.returncode == 2 and "holds no trained IDM" in missing.stderr
+
+
+def test_policy_settings_take_their_defaults_from_the_yaml_and_refuse_unknown_keys_and_wrong_types():
+    from omegaconf import OmegaConf
+
+    from vidar.paths import config_dir
+    from vidar.policies.vidar import VidarSettings
+
+    shipped = OmegaConf.load(config_dir() / "policy" / "vidar.yaml")
+    settings = VidarSettings.from_node({"reranker": {"name": "heuristic"}, "steps": 3})
+    assert settings.mode == shipped.mode and settings.candidates == shipped.candidates and settings.steps == 3
+    assert settings.reranker == {"name": "heuristic"} and settings.idm_precision == "32"
+    assert VidarSettings.from_node({"candidates": 1}).reranker is None  # K = 1 ranks nothing
+    with pytest.raises(ConfigError, match="no key\\(s\\) candidate; its keys are: name, run"):
+        VidarSettings.from_node({"candidate": 3, "reranker": {"name": "none"}})
+    with pytest.raises(ConfigError, match="policy.candidates must be an int, got 'four'"):
+        VidarSettings.from_node({"candidates": "four", "reranker": {"name": "none"}})
+    with pytest.raises(ConfigError, match="K > 1 candidates needs policy.reranker"):
+        VidarSettings.from_node({"candidates": 3})
+    with pytest.raises(ConfigError, match="policy.mode must be one of open_loop, receding_horizon"):
+        VidarSettings.from_node({"mode": "closed", "candidates": 1}).check_mode()

@@ -13,7 +13,7 @@ from omegaconf import OmegaConf
 from vidar.commands import train as train_command
 from vidar.errors import ConfigError
 from vidar.runs import identity, load_idm, load_video, read_config
-from vidar.stages import LAST, WEIGHTS, same_model
+from vidar.checkpoints import LAST, WEIGHTS, same_model
 
 
 def test_weights_identity_ignores_where_weights_come_from_but_not_their_shapes():

@@ -26,7 +26,7 @@ from vidar.errors import ConfigError
 from vidar.policies import EpisodeContext, build_policy
 from vidar.policies.base import act_batch, fork
 from vidar.policies.remote import RemoteError, RemotePolicy
-from vidar.serve import wire
+from vidar import wire
 from vidar.serve.messages import RequestReader
 from vidar.serve.server import BackgroundServer, ByteBudget, PolicyServer
 from vidar.sim.evaluate import evaluate_policy

@@ -6,7 +6,7 @@ import json
 import logging
 
 import imageio.v3 as iio
-import lightning as L  # first: triton before MuJoCo's GL (see vidar/commands/evaluate.py)
+import lightning as L  # first: triton before MuJoCo's GL (see vidar/sim/__init__.py)
 import numpy as np
 import pytest
 import torch
@@ -29,7 +29,7 @@ from vidar.runs import identity
 from vidar.sim import experts
 from vidar.sim.env import CAMERAS, TASKS
 from vidar.sim.evaluate import evaluate_policy
-from vidar.stages import WEIGHTS, save_weights
+from vidar.checkpoints import WEIGHTS, save_weights
 
 SMALL = dict(camera_height=24, camera_width=32)
 

@@ -177,7 +177,7 @@ def test_tensorboard_logger_is_one_override_away(compose_config, tmp_path):
 
 def test_weights_of_another_model_are_refused_not_partially_loaded(tmp_path):
     from vidar.backbones.tiny_dit import TinyDiT
-    from vidar.stages import load_weights, save_weights
+    from vidar.checkpoints import load_weights, save_weights
 
     small = TinyDiT(dim=32, depth=1, heads=2, text_dim=16, text_layers=1)
     path = save_weights(small, tmp_path / "w.safetensors", {"name": "tiny_dit", "params": "small"})
@@ -206,7 +206,7 @@ def test_weights_from_a_gathered_state_dict_store_tied_weights_once_and_reload(t
     from safetensors import safe_open
 
     from vidar.backbones.wan22 import Wan22Backbone
-    from vidar.stages import load_weights, save_weights, tied_copies
+    from vidar.checkpoints import load_weights, save_weights, tied_copies
 
     torch.manual_seed(0)
     model = Wan22Backbone(preset="tiny")

@@ -1,14 +1,13 @@
-"""Turn config nodes into objects: the one edge where plugins are created and Hydra `instantiate` is called."""
+"""Turn plugin config nodes into objects (backbone, IDM, reranker): the one edge where plugins are created.
+
+A stage's trainer, logger and callbacks are built by `vidar.stages`, policies by `vidar.policies.base`."""
 
 from __future__ import annotations
 
 import inspect
 import logging
-from pathlib import Path
 from typing import Any
 
-import lightning as L
-from hydra.utils import instantiate
 from omegaconf import DictConfig
 
 from vidar import registry
@@ -83,51 +82,10 @@ def build_reranker(node: DictConfig):
     return create_plugin("reranker", node, Reranker)
 
 
-def build_logger(cfg: DictConfig, save_dir: Path):
-    """The configured Lightning logger (csv by default), writing under `save_dir`."""
-    if cfg.get("logger") is None:
-        return False
-    try:
-        return instantiate(cfg.logger, save_dir=str(save_dir))
-    except Exception as exc:  # a missing optional dependency keeps its install hint
-        raise ConfigError(f"cannot create logger {cfg.logger.get('_target_')}: {exc}") from exc
+def build_test_time_reranker(node: DictConfig | dict | None):
+    """The reranker a policy's node names, or None for `none` or null: no test-time scaling (K = 1 needs none)."""
+    if node is None or node.get("name") in (None, "none"):
+        return None
+    from omegaconf import OmegaConf
 
-
-def build_callbacks(cfg: DictConfig, checkpoint_dir: Path, ema_decay: float | None = None) -> list[L.Callback]:
-    """The configured callbacks; the checkpoint callback writes into `checkpoint_dir`."""
-    callbacks = []
-    for name, node in (cfg.get("callbacks") or {}).items():
-        if node is None:
-            continue
-        extra = {"dirpath": str(checkpoint_dir)} if name == "checkpoint" else {}
-        callbacks.append(instantiate(node, **extra))
-    if ema_decay:
-        from lightning.pytorch.callbacks import EMAWeightAveraging
-
-        callbacks.append(EMAWeightAveraging(decay=float(ema_decay)))
-    return callbacks
-
-
-def build_trainer(
-    cfg: DictConfig, stage_dir: Path, max_steps: int, ema_decay: float | None = None, model: Any = None
-) -> L.Trainer:
-    """A Lightning Trainer for one stage: logs, checkpoints and samples under `stage_dir`.
-
-    A `trainer.strategy` node (trainer=ddp|fsdp|deepspeed) is built by `vidar.training.distributed`;
-    `model` is what FSDP wraps block by block (the backbone or the IDM).
-    """
-    from vidar.training.distributed import build_strategy
-
-    node = plain(cfg.trainer)
-    overrides: dict[str, Any] = {"default_root_dir": str(stage_dir)}
-    if int(node.get("max_steps", -1)) < 0:
-        overrides["max_steps"] = int(max_steps)
-    callbacks = build_callbacks(cfg, stage_dir / "checkpoints", ema_decay)
-    if isinstance(node.get("strategy"), dict):
-        wait_s = sum(float(getattr(callback, "wait_budget_s", 0.0)) for callback in callbacks)
-        overrides["strategy"] = build_strategy(node.pop("strategy"), model, extra_wait_s=wait_s)
-    if node.get("enable_progress_bar", True):
-        from vidar.callbacks.progress import StepProgressBar
-
-        callbacks.append(StepProgressBar())
-    return instantiate(node, logger=build_logger(cfg, stage_dir), callbacks=callbacks, **overrides)
+    return build_reranker(node if OmegaConf.is_config(node) else OmegaConf.create(node))

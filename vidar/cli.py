@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib
 import importlib.util
 import sys
 import warnings
@@ -27,8 +26,8 @@ USAGE = """usage: python -m vidar <command> [key=value ...] [-m|--multirun] [--h
 
 commands:
 {commands}
-  list        registered backbones, IDMs, rerankers, policies and embodiments, and where each
-              comes from (python -m vidar list [backbone|idm|reranker|policy|embodiment] [--check])
+  list        registered plugins (backbones, IDMs, rerankers, policies, embodiments, episode generators)
+              and where each comes from (python -m vidar list [{kinds}] [--check])
 
 Hydra overrides choose plugins and settings, e.g. backbone=tiny_dit idm=resnet trainer.max_steps=10;
 -m sweeps comma-separated values (idm.optim.lr=1e-3,1e-4). `python -m vidar <command> --help`
@@ -37,7 +36,9 @@ lists a command's config groups and values."""
 
 def usage() -> str:
     lines = "\n".join(f"  {name:<10}  {text}" for name, (_, text) in COMMANDS.items())
-    return USAGE.format(commands=lines)
+    from vidar.registry import GROUPS
+
+    return USAGE.format(commands=lines, kinds="|".join(GROUPS))
 
 
 def fail(command: str, error: Exception) -> int:
@@ -142,8 +143,9 @@ def run_hydra(command: str, overrides: Sequence[str]) -> int:
 
     from vidar.paths import config_dir
 
-    module_name, _, function_name = COMMANDS[command][0].partition(":")
-    task = getattr(importlib.import_module(module_name), function_name)
+    from vidar.registry import import_object
+
+    task = import_object(COMMANDS[command][0])
 
     def hydra_task(cfg: DictConfig):
         run_dir = Path(HydraConfig.get().runtime.output_dir)

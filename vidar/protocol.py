@@ -1,7 +1,8 @@
 """The policy protocol's data types, embodiment-neutral: what the simulator, the policies and the server share.
 
 An `Observation` is one step as a robot sees it (joint positions, camera images); `EpisodeContext` is what a
-policy is told at the start of an episode; `check_chunk` holds a policy's action chunk to its embodiment's
+policy is told at the start of an episode; `Policy` is what every policy provides (`vidar.policies.base` says
+the rest of the contract); `check_chunk` holds a policy's action chunk to its embodiment's
 action size. Nothing here imports the simulator, a policy or the server, so each of them can import it.
 """
 
@@ -9,15 +10,15 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from vidar.embodiment import ALOHA, EmbodimentSpec
 from vidar.errors import DataError
 
-CONTROL_HZ = 50.0
-"""The ALOHA simulator's (and a real ALOHA's) control rate; other embodiments carry their own (`control_hz`)."""
+CONTROL_HZ = ALOHA.control_hz
+"""The ALOHA simulator's control rate (its spec's); other embodiments carry their own (`control_hz`)."""
 
 
 @dataclass
@@ -39,6 +40,18 @@ class EpisodeContext:
     seed: int
     split: str = "clean"
     instruction: str = ""
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """Anything with `reset` and `act` (optional hooks: `vidar.policies.base`)."""
+
+    def reset(self, context: EpisodeContext) -> None:
+        """Start a new episode (scene seed, split, task and instruction in `context`)."""
+
+    def act(self, observation: Observation, instruction: str) -> np.ndarray:
+        """The next chunk of actions, float [n, action_dim] of its embodiment, executed open-loop; n = 0 ends
+        the episode."""
 
 
 def embodiment_of(policy: Any) -> EmbodimentSpec:

@@ -1,5 +1,5 @@
-"""The plugin registry: the one place that reads the entry points of backbones, IDMs, rerankers, policies
-and embodiments.
+"""The plugin registry: the one place that reads the entry points of backbones, IDMs, rerankers, policies,
+embodiments and episode generators (what `data.generate.kind` names).
 
 Listing reads names from package metadata without importing plugin code; a plugin is imported
 only when it is chosen, and a plugin that fails to import breaks only itself.
@@ -26,6 +26,7 @@ GROUPS: dict[str, str] = {
     "reranker": "vidar.rerankers",
     "policy": "vidar.policies",
     "embodiment": "vidar.embodiments",
+    "generator": "vidar.generators",
 }
 """Config group name -> entry-point group."""
 
@@ -91,15 +92,21 @@ def get_entry(kind: str, name: str) -> Entry:
     return known[name]
 
 
+def import_object(path: str) -> Any:
+    """What `package.module:attribute.sub` names, imported (the module itself without `:`): the one reader of
+    such paths (entry-point values, `policy.name=pkg.mod:factory`, `policy_factory`, the CLI's commands)."""
+    module_name, _, attribute = path.partition(":")
+    obj: Any = importlib.import_module(module_name.strip())
+    for part in filter(None, attribute.strip().split(".")):
+        obj = getattr(obj, part)
+    return obj
+
+
 def load(kind: str, name: str) -> Any:
     """Import and return the object registered as `name` (a class or factory)."""
     entry = get_entry(kind, name)
-    module_name, _, attribute = entry.value.partition(":")
     try:
-        module = importlib.import_module(module_name.strip())
-        obj: Any = module
-        for part in filter(None, attribute.strip().split(".")):
-            obj = getattr(obj, part)
+        obj = import_object(entry.value)
     except Exception as exc:  # a broken plugin must break only itself, with its cause named
         raise PluginError(
             f"{kind} '{name}' from distribution '{entry.distribution}' failed to load "

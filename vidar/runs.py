@@ -18,7 +18,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from vidar import builders
 from vidar.errors import ConfigError
-from vidar.stages import LAST, WEIGHTS, check_checkpoint, checkpoint_weights, load_weights, read_run_config
+from vidar.checkpoints import LAST, WEIGHTS, check_checkpoint, checkpoint_weights, load_weights, read_run_config
 
 if TYPE_CHECKING:
     from vidar.embodiment import EmbodimentSpec
@@ -30,7 +30,7 @@ log = logging.getLogger(__name__)
 
 
 def identity(node: DictConfig) -> dict[str, str]:
-    """What a set of weights belongs to: the plugin name and its params (see `stages.same_model`)."""
+    """What a set of weights belongs to: the plugin name and its params (see `checkpoints.same_model`)."""
     return {"name": str(node.name), "params": json.dumps(builders.plain(node.get("params")) or {}, sort_keys=True)}
 
 

@@ -2,41 +2,30 @@
 
 A stage folder holds `checkpoints/last.ckpt` while it runs and `weights.safetensors` when it is done.
 Running the same command again in the same run folder skips finished stages and resumes the
-unfinished one from its last checkpoint, at the same global step.
+unfinished one from its last checkpoint, at the same global step. `build_trainer` makes a stage's
+Lightning Trainer (its logger, callbacks and strategy); the files themselves are `vidar.checkpoints`'.
 """
 
 from __future__ import annotations
 
-import json
 import logging
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import lightning as L
 import torch
-from omegaconf import DictConfig, OmegaConf
-from safetensors.torch import load_model, save_file, save_model
+from hydra.utils import instantiate
+from omegaconf import DictConfig
 
-from vidar.atomic import atomic_path, write_json
+from vidar.atomic import write_json
+from vidar.checkpoints import IDENTITY_KEY, LAST, WEIGHTS, check_checkpoint, load_weights, save_weights
 from vidar.errors import ConfigError
-from vidar.training.distributed import sharded
+from vidar.nodes import plain
+from vidar.training.distributed import build_strategy, sharded
 
 log = logging.getLogger(__name__)
-
-WEIGHTS = "weights.safetensors"
-LAST = Path("checkpoints") / "last.ckpt"
-RUN_CONFIG = "config.yaml"
-
-
-def read_run_config(run: Path, option: str) -> DictConfig:
-    """The composed config a `python -m vidar train` run saved; `option` names the key that gave `run`."""
-    config = run / RUN_CONFIG
-    if not config.is_file():
-        raise ConfigError(f"{option}={run} has no {RUN_CONFIG}; give the folder of a `python -m vidar train` run")
-    return OmegaConf.load(config)
-
 
 @dataclass
 class StageResult:
@@ -50,25 +39,6 @@ class StageResult:
     skipped: bool
 
 
-IDENTITY_KEY = "vidar_identity"
-
-RUNTIME_PARAMS = frozenset({"pretrained", "gradient_checkpointing", "dtype"})
-"""Params that change where weights come from or how they run, not their shapes or meaning."""
-
-
-def same_model(stored: dict[str, str] | None, identity: dict[str, str]) -> bool:
-    """Whether two identities ({name, params as JSON}) name the same model, ignoring RUNTIME_PARAMS."""
-
-    def essence(ident: dict[str, str]) -> tuple[str | None, dict]:
-        try:
-            params = json.loads(ident.get("params") or "{}")
-        except (TypeError, ValueError):
-            params = {"<unparsed>": ident.get("params")}
-        return ident.get("name"), {k: v for k, v in params.items() if k not in RUNTIME_PARAMS}
-
-    return stored is not None and essence(stored) == essence(identity)
-
-
 class StampIdentity(L.Callback):
     """Writes what model a Lightning checkpoint belongs to (`identity`) into it, for `check_checkpoint`."""
 
@@ -77,112 +47,6 @@ class StampIdentity(L.Callback):
 
     def on_save_checkpoint(self, trainer: L.Trainer, module: L.LightningModule, checkpoint: dict) -> None:
         checkpoint[IDENTITY_KEY] = self.identity
-
-
-def checkpoint_metadata(path: Path) -> dict:
-    """What a Lightning checkpoint holds besides tensors: a file, or the folder a sharded strategy writes.
-
-    FSDP's sharded checkpoints keep it in `<folder>/meta.pt`, DeepSpeed's in
-    `<folder>/<tag>/mp_rank_00_model_states.pt` (with the module's weights, loaded here only as tensors).
-    """
-    if path.is_dir():
-        candidates = [path / "meta.pt", *sorted(path.glob("*/mp_rank_00_model_states.pt")),
-                      *sorted(path.glob("*/zero_pp_rank_0_mp_rank_00_model_states.pt"))]
-        found = next((c for c in candidates if c.is_file()), None)
-        if found is None:
-            raise ConfigError(f"{path} is a folder but neither an FSDP sharded checkpoint (meta.pt) nor a DeepSpeed "
-                              "one (<tag>/mp_rank_00_model_states.pt); move it away to restart the stage")
-        path = found
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-    except Exception as exc:  # truncated or not a checkpoint at all
-        raise ConfigError(f"{path} is not a readable Lightning checkpoint ({exc}); move it away to restart "
-                          "the stage from its beginning") from exc
-
-
-def checkpoint_weights(path: Path, module: torch.nn.Module) -> dict[str, torch.Tensor]:
-    """The module weights of a Lightning checkpoint of `module`, read without its optimizer state.
-
-    A file (one rank's full state): its `state_dict`, memory-mapped. An FSDP sharded folder: the `model.*`
-    entries of its distributed checkpoint, read into a copy of `module`'s state dict (no process group
-    needed). A DeepSpeed folder: `<tag>/mp_rank_00_model_states.pt`'s `module` (ZeRO 1-2 keep the whole
-    weights there; ZeRO-3 keeps only placeholders, so its shards are gathered with DeepSpeed's own
-    `get_fp32_state_dict_from_zero_checkpoint`).
-    """
-    if not path.is_dir():
-        return torch.load(path, map_location="cpu", weights_only=True, mmap=True)["state_dict"]
-    if (path / "meta.pt").is_file():
-        from torch.distributed.checkpoint import FileSystemReader, load
-
-        state = {"model": {k: v.detach().clone() for k, v in module.state_dict().items()}}
-        with warnings.catch_warnings():  # "assuming the intent is to load in a single process": it is
-            warnings.filterwarnings("ignore", message=".*load in a single process")
-            load(state, storage_reader=FileSystemReader(str(path)), no_dist=True)
-        return state["model"]
-    found = sorted(path.glob("*/mp_rank_00_model_states.pt"))
-    if not found:
-        checkpoint_metadata(path)  # raises, naming the layouts it knows
-    weights = torch.load(found[0], map_location="cpu", weights_only=True, mmap=True)["module"]
-    weights = {k.removeprefix("_forward_module."): v for k, v in weights.items()}
-    expected = module.state_dict()
-    if all(k in weights and weights[k].shape == v.shape for k, v in expected.items()):
-        return weights
-    try:  # ZeRO-3: placeholders in the model states, the weights sharded over the optimizer files
-        from deepspeed.utils.zero_to_fp32 import get_fp32_state_dict_from_zero_checkpoint
-    except ImportError as exc:
-        raise ConfigError(f"{path} is a DeepSpeed ZeRO-3 checkpoint, whose weights are sharded; reading them needs "
-                          'DeepSpeed (pip install "vidar[deepspeed]"), or wait for the stage to write '
-                          f"{WEIGHTS}") from exc
-    weights = get_fp32_state_dict_from_zero_checkpoint(str(path), tag=found[0].parent.name)
-    return {k.removeprefix("_forward_module."): v for k, v in weights.items()}
-
-
-def check_checkpoint(path: Path, identity: dict[str, str]) -> int:
-    """The global step of a Lightning checkpoint of this stage; a checkpoint of another model is a ConfigError.
-
-    Resuming a run folder with another backbone (or IDM, or their params) would otherwise fail deep in
-    `load_state_dict` with a list of key names, or, for same-shaped models, load silently. Sharded
-    checkpoints (folders) are read through their metadata file; Lightning loads them itself.
-    """
-    checkpoint = checkpoint_metadata(path)
-    stored = checkpoint.get(IDENTITY_KEY)
-    if stored is not None and not same_model(stored, identity):
-        raise ConfigError(
-            f"{path} is a checkpoint of {stored}, not of {identity}; resume with the config that made it "
-            "(same backbone / idm and params) or start a new run folder (another hydra.run.dir)"
-        )
-    return int(checkpoint.get("global_step", 0))
-
-
-def save_weights(
-    module: torch.nn.Module, path: Path, identity: dict[str, str], state: dict[str, torch.Tensor] | None = None
-) -> Path:
-    """Save a module's weights with an identity (what model they belong to), atomically.
-
-    `state` is the module's full state dict when the module itself holds only shards of it (FSDP, ZeRO-3:
-    `full_state_dict` gathers it); tied weights are stored once either way.
-    """
-    metadata = {"vidar": json.dumps(identity, sort_keys=True)}
-    with atomic_path(path) as tmp:
-        if state is None:
-            save_model(module, str(tmp), metadata=metadata)
-        else:
-            tied = tied_copies(module)
-            save_file({k: v.detach().cpu().contiguous().clone() for k, v in state.items() if k not in tied}, str(tmp),
-                      metadata=metadata)
-    return path
-
-
-def tied_copies(module: torch.nn.Module) -> set[str]:
-    """Names of parameters that are another, earlier-named parameter (tied weights, e.g. T5's embeddings)."""
-    first: dict[int, str] = {}
-    copies = set()
-    for name, parameter in module.named_parameters(remove_duplicate=False):
-        if id(parameter) in first:
-            copies.add(name)
-        else:
-            first[id(parameter)] = name
-    return copies
 
 
 def full_state_dict(trainer: L.Trainer) -> dict[str, torch.Tensor] | None:
@@ -209,20 +73,52 @@ def full_state_dict(trainer: L.Trainer) -> dict[str, torch.Tensor] | None:
     return None
 
 
-def load_weights(module: torch.nn.Module, path: Path, identity: dict[str, str]) -> None:
-    """Load weights saved by `save_weights`, refusing weights of another model instead of a partial load."""
-    from safetensors import safe_open
+def build_logger(cfg: DictConfig, save_dir: Path):
+    """The configured Lightning logger (csv by default), writing under `save_dir`."""
+    if cfg.get("logger") is None:
+        return False
+    try:
+        return instantiate(cfg.logger, save_dir=str(save_dir))
+    except Exception as exc:  # a missing optional dependency keeps its install hint
+        raise ConfigError(f"cannot create logger {cfg.logger.get('_target_')}: {exc}") from exc
 
-    with safe_open(str(path), framework="pt") as f:
-        stored = json.loads((f.metadata() or {}).get("vidar", "{}"))
-    if not same_model(stored, identity):
-        raise ConfigError(
-            f"{path} holds weights of {stored or 'an unknown model'}, not of {identity}; "
-            "use the same backbone/idm config as the run that made it, or start a new run folder"
-        )
-    missing, unexpected = load_model(module, str(path), strict=True)
-    if missing or unexpected:
-        raise ConfigError(f"{path} does not match the model: missing {missing}, unexpected {unexpected}")
+
+def build_callbacks(cfg: DictConfig, checkpoint_dir: Path, ema_decay: float | None = None) -> list[L.Callback]:
+    """The configured callbacks; the checkpoint callback writes into `checkpoint_dir`."""
+    callbacks = []
+    for name, node in (cfg.get("callbacks") or {}).items():
+        if node is None:
+            continue
+        extra = {"dirpath": str(checkpoint_dir)} if name == "checkpoint" else {}
+        callbacks.append(instantiate(node, **extra))
+    if ema_decay:
+        from lightning.pytorch.callbacks import EMAWeightAveraging
+
+        callbacks.append(EMAWeightAveraging(decay=float(ema_decay)))
+    return callbacks
+
+
+def build_trainer(
+    cfg: DictConfig, stage_dir: Path, max_steps: int, ema_decay: float | None = None, model: Any = None
+) -> L.Trainer:
+    """A Lightning Trainer for one stage: logs, checkpoints and samples under `stage_dir`.
+
+    A `trainer.strategy` node (trainer=ddp|fsdp|deepspeed) is built by `vidar.training.distributed`;
+    `model` is what FSDP wraps block by block (the backbone or the IDM).
+    """
+    node = plain(cfg.trainer)
+    overrides: dict[str, Any] = {"default_root_dir": str(stage_dir)}
+    if int(node.get("max_steps", -1)) < 0:
+        overrides["max_steps"] = int(max_steps)
+    callbacks = build_callbacks(cfg, stage_dir / "checkpoints", ema_decay)
+    if isinstance(node.get("strategy"), dict):
+        wait_s = sum(float(getattr(callback, "wait_budget_s", 0.0)) for callback in callbacks)
+        overrides["strategy"] = build_strategy(node.pop("strategy"), model, extra_wait_s=wait_s)
+    if node.get("enable_progress_bar", True):
+        from vidar.callbacks.progress import StepProgressBar  # here: vidar.callbacks loads the simulator
+
+        callbacks.append(StepProgressBar())
+    return instantiate(node, logger=build_logger(cfg, stage_dir), callbacks=callbacks, **overrides)
 
 
 def validated_at_end(trainer: L.Trainer) -> bool:

@@ -1,12 +1,12 @@
 # HunyuanVideo-I2V over diffusers (vidar.backbones.hunyuan): 16-channel VAE latents, LLaVA-Llama-3 + CLIP-L text,
-# first latent frame token-replaced by the clean observation. Real weights come from a local diffusers-format
-# folder (transformer/, vae/, text_encoder/, text_encoder_2/, tokenizer/, tokenizer_2/), e.g.
-# backbone.pretrained=/data/HunyuanVideo-I2V; backbone.preset=tiny builds a random-init model of
+# first latent frame token-replaced by the clean observation. Real weights: backbone.pretrained=
+# hunyuanvideo-community/HunyuanVideo-I2V (fetched into the Hugging Face cache) or a local diffusers-format copy
+# (transformer/, vae/, text_encoder/, text_encoder_2/, tokenizer/, tokenizer_2/); backbone.preset=tiny builds a random-init model of
 # the same classes for CPU work. data.num_frames should be 4k+1 (e.g. 61), data.height /
 # data.width multiples of 16; other clips are padded (repeated last frame / edges) with a warning.
 name: hunyuan
-preset: i2v_13b                # i2v_13b (local weights) or tiny (random init, offline tokenizers)
-pretrained: null               # the local diffusers-format weights folder for i2v_13b
+preset: i2v_13b                # i2v_13b (real weights) or tiny (random init, offline tokenizers)
+pretrained: null               # i2v_13b: the hub id hunyuanvideo-community/HunyuanVideo-I2V or a local copy
 params:
   preset: ${backbone.preset}
   pretrained: ${backbone.pretrained}

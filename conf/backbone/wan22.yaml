@@ -1,11 +1,11 @@
 # Wan2.2 TI2V-5B over diffusers (vidar.backbones.wan22): 48-channel VAE latents, UMT5 text, first frame clean.
-# Real weights come from a local diffusers-format folder (transformer/, vae/, text_encoder/, tokenizer/),
-# e.g. backbone.pretrained=/data/Wan2.2-TI2V-5B-Diffusers; backbone.preset=tiny builds a
+# Real weights: backbone.pretrained=Wan-AI/Wan2.2-TI2V-5B-Diffusers (fetched into the Hugging Face cache) or a
+# local diffusers-format copy (transformer/, vae/, text_encoder/, tokenizer/); backbone.preset=tiny builds a
 # random-init model of the same classes for CPU work. data.num_frames should be 4k+1 (e.g. 61) and sides
 # multiples of 32; other clips are padded (repeated last frame / edges) with a warning.
 name: wan22
-preset: ti2v_5b                # ti2v_5b (local weights) or tiny (random init, offline tokenizer)
-pretrained: null               # the local diffusers-format weights folder for ti2v_5b
+preset: ti2v_5b                # ti2v_5b (real weights) or tiny (random init, offline tokenizer)
+pretrained: null               # ti2v_5b: the hub id Wan-AI/Wan2.2-TI2V-5B-Diffusers or a local copy
 params:
   preset: ${backbone.preset}
   pretrained: ${backbone.pretrained}

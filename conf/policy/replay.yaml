@@ -1,5 +1,5 @@
 # Judge a trained IDM alone: the expert's rendered frames go through the IDM, its actions run
-# (vidar.policy.ReplayPolicy). python -m vidar eval policy=replay policy.run=outputs/train/<date>
+# (vidar.policies.replay.ReplayPolicy). python -m vidar eval policy=replay policy.run=outputs/train/<date>
 name: replay
 run: null           # a `python -m vidar train` run folder with idm/weights.safetensors and config.yaml
 height: null        # IDM input (aggregated frame) size; null = the run's data.height / data.width

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import re
 import string
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
@@ -49,12 +50,36 @@ def load_local_parts(
     return tuple(parts)
 
 
+HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
+"""`owner/name`: a Hugging Face hub model id (tried only when no local folder has that path)."""
+
+
+def fetch_from_hub(repo_id: str, names: Iterable[str]) -> Path:
+    """The hub snapshot of `repo_id`'s parts `names` (and model_index.json) in the Hugging Face cache, downloaded
+    on first use; offline or unknown is a ConfigError saying how to get a local folder instead."""
+    from huggingface_hub import snapshot_download
+
+    patterns = ["model_index.json", *(f"{name}/*" for name in names)]
+    try:
+        return Path(snapshot_download(repo_id, allow_patterns=patterns))
+    except Exception as exc:  # offline, unknown repo, gated model, disk full: the hub's own message says which
+        raise ConfigError(f"backbone.pretrained={repo_id} is neither a local folder nor a model the hub gives "
+                          f"({type(exc).__name__}: {exc}); download it where the hub is reachable "
+                          f"(hf download {repo_id} --local-dir DIR) and set backbone.pretrained=DIR") from exc
+
+
 def check_local_parts(folder: str | Path | None, names: Iterable[str], needs: str,
                       layout_help: Callable[[Any], str]) -> Path:
-    """The folder, when it holds every part `names` as a subfolder; a ConfigError saying what is missing otherwise."""
+    """The folder, when it holds every part `names` as a subfolder; a ConfigError saying what is missing otherwise.
+
+    A value that is no local path but reads `owner/name` is a hub id: its parts are fetched into the
+    Hugging Face cache first (`fetch_from_hub`)."""
     if folder is None:
         raise ConfigError(f"{needs} needs weights: {layout_help('PATH')}")
+    names = list(names)
     root = Path(folder).expanduser()
+    if not root.exists() and HUB_ID.match(str(folder)):
+        root = fetch_from_hub(str(folder), names)
     missing = [name + "/" for name in names if not (root / name).is_dir()]
     if not root.is_dir() or missing:
         what = "does not exist" if not root.is_dir() else f"lacks {', '.join(missing)}"

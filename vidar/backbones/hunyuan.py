@@ -19,9 +19,9 @@ The distilled I2V transformer embeds a guidance value (`guidance_embeds`); it ge
 `embedded_guidance` (x 1000, as diffusers' pipeline passes it) in training and sampling alike.
 
 Presets (`backbone.preset`):
-- `i2v_13b`: the real model, loaded offline from a local diffusers-format folder
-  (`backbone.pretrained=PATH`, e.g. a copy of hunyuanvideo-community/HunyuanVideo-I2V) with the
-  subfolders transformer/, vae/, text_encoder/, text_encoder_2/, tokenizer/ and tokenizer_2/.
+- `i2v_13b`: the real model, from `backbone.pretrained`: the hub id hunyuanvideo-community/HunyuanVideo-I2V
+  (fetched into the Hugging Face cache on first use) or a local diffusers-format copy with the
+  subfolders transformer/, vae/, text_encoder/, text_encoder_2/, tokenizer/ and tokenizer_2/, loaded offline.
 - `tiny`: the same classes with random weights and tiny widths, for CPU work and tests; both
   tokenizers are byte-pair tokenizers trained in memory (Llama-3 and CLIP special tokens), no file.
 
@@ -61,7 +61,7 @@ from vidar.backbones.diffusers_common import (
     tiny_tokenizer,
 )
 from vidar.errors import ConfigError
-from vidar.video import flow
+from vidar.backbones.diffusers_time import from_diffusers_velocity, to_diffusers_timestep
 
 log = logging.getLogger(__name__)
 
@@ -127,11 +127,11 @@ def tiny_components() -> Parts:
 def layout_help(folder: Any) -> str:
     """What `preset=i2v_13b` expects on disk, and how to pick the tiny preset instead."""
     return (
-        f"backbone.pretrained={folder} must be a local diffusers-format HunyuanVideo-I2V folder "
-        "(e.g. a download of hunyuanvideo-community/HunyuanVideo-I2V, the token_replace variant) holding "
-        "transformer/ (HunyuanVideoTransformer3DModel), vae/ (AutoencoderKLHunyuanVideo), text_encoder/ "
-        "(LlavaForConditionalGeneration), text_encoder_2/ (CLIPTextModel), tokenizer/ and tokenizer_2/; nothing "
-        "is downloaded. For a small random-init model on CPU use backbone.preset=tiny"
+        f"backbone.pretrained={folder} must be the hub id hunyuanvideo-community/HunyuanVideo-I2V (the "
+        "token_replace variant) or a local diffusers-format copy of it holding transformer/ "
+        "(HunyuanVideoTransformer3DModel), vae/ (AutoencoderKLHunyuanVideo), text_encoder/ "
+        "(LlavaForConditionalGeneration), text_encoder_2/ (CLIPTextModel), tokenizer/ and tokenizer_2/. "
+        "For a small random-init model on CPU use backbone.preset=tiny"
     )
 
 
@@ -265,7 +265,7 @@ class HunyuanBackbone(DiffusersBackbone):
         if (t[:, :n] != 1).any() or (t[:, n:] != noisy[:, None]).any():
             raise ValueError("backbone=hunyuan needs t = 1 on the first latent frame and one time on all others, "
                              f"got {t.tolist()}")
-        return flow.to_diffusers_timestep(noisy)
+        return to_diffusers_timestep(noisy)
 
     def transformer_output(self, x_t: Tensor, t: Tensor, text: TextCondition) -> Tensor:
         """The raw diffusers prediction (noise - data) for our x_t and per-frame times t."""
@@ -282,4 +282,4 @@ class HunyuanBackbone(DiffusersBackbone):
 
     def velocity(self, x_t: Tensor, t: Tensor, text: TextCondition) -> Tensor:
         """v = x_1 - x_0 from HunyuanVideo's noise - data prediction; t is [B, T'], 1 on the clean first frame."""
-        return flow.from_diffusers_velocity(self.transformer_output(x_t, t, text)).to(x_t.dtype)
+        return from_diffusers_velocity(self.transformer_output(x_t, t, text)).to(x_t.dtype)

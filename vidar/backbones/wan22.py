@@ -6,9 +6,9 @@ the shared module keeps that frame clean (t = 1) and out of the loss. Latents ar
 the VAE config's `latents_mean` / `latents_std` exactly as diffusers' Wan pipelines do.
 
 Presets (`backbone.preset`):
-- `ti2v_5b`: the real model, loaded offline from a local diffusers-format folder
-  (`backbone.pretrained=PATH`, e.g. a copy of Wan-AI/Wan2.2-TI2V-5B-Diffusers) with the
-  subfolders transformer/, vae/, text_encoder/ and tokenizer/.
+- `ti2v_5b`: the real model, from `backbone.pretrained`: the hub id Wan-AI/Wan2.2-TI2V-5B-Diffusers
+  (fetched into the Hugging Face cache on first use) or a local diffusers-format copy with the
+  subfolders transformer/, vae/, text_encoder/ and tokenizer/, loaded offline.
 - `tiny`: the same classes with random weights and tiny widths, for CPU work and tests. Its
   tokenizer is a byte-pair tokenizer trained in memory (with the `tokenizers` library) on vidar's
   prompt template over the printable ASCII alphabet, so any ASCII prompt tokenizes with no file.
@@ -38,7 +38,7 @@ from vidar.backbones.diffusers_common import (
     tiny_tokenizer,
 )
 from vidar.errors import ConfigError
-from vidar.video import flow
+from vidar.backbones.diffusers_time import from_diffusers_velocity, to_diffusers_timestep
 
 log = logging.getLogger(__name__)
 
@@ -82,9 +82,9 @@ def tiny_components() -> tuple[WanTransformer3DModel, AutoencoderKLWan, UMT5Enco
 def layout_help(folder: Any) -> str:
     """What `preset=ti2v_5b` expects on disk, and how to pick the tiny preset instead."""
     return (
-        f"backbone.pretrained={folder} must be a local diffusers-format Wan2.2 TI2V-5B folder "
-        "(e.g. a download of Wan-AI/Wan2.2-TI2V-5B-Diffusers) holding transformer/ (WanTransformer3DModel), "
-        "vae/ (AutoencoderKLWan), text_encoder/ (UMT5EncoderModel) and tokenizer/; nothing is downloaded. "
+        f"backbone.pretrained={folder} must be the hub id Wan-AI/Wan2.2-TI2V-5B-Diffusers or a local "
+        "diffusers-format copy of it holding transformer/ (WanTransformer3DModel), vae/ (AutoencoderKLWan), "
+        "text_encoder/ (UMT5EncoderModel) and tokenizer/. "
         "For a small random-init model on CPU use backbone.preset=tiny"
     )
 
@@ -196,7 +196,7 @@ class Wan22Backbone(DiffusersBackbone):
             raise ConfigError(f"latent grid {frames}x{height}x{width} is not divisible by the Wan patch "
                               f"{pt}x{ph}x{pw}; change data.num_frames / data.height / data.width")
         token_time = t.reshape(b, frames // pt, pt).amin(dim=2)  # a token is as noisy as its noisiest frame
-        return flow.to_diffusers_timestep(token_time).repeat_interleave((height // ph) * (width // pw), dim=1)
+        return to_diffusers_timestep(token_time).repeat_interleave((height // ph) * (width // pw), dim=1)
 
     def transformer_output(self, x_t: Tensor, t: Tensor, text: TextCondition) -> Tensor:
         """The raw diffusers prediction (noise - data) for our x_t and per-frame times t."""
@@ -207,4 +207,4 @@ class Wan22Backbone(DiffusersBackbone):
 
     def velocity(self, x_t: Tensor, t: Tensor, text: TextCondition) -> Tensor:
         """v = x_1 - x_0 from Wan's noise - data prediction; t is [B, T'], 1 on the clean first frame."""
-        return flow.from_diffusers_velocity(self.transformer_output(x_t, t, text)).to(x_t.dtype)
+        return from_diffusers_velocity(self.transformer_output(x_t, t, text)).to(x_t.dtype)

@@ -9,7 +9,6 @@ video model, with the IDM of the same run (trained first by `target=all`) or of 
 
 from __future__ import annotations
 
-import importlib
 import logging
 from collections.abc import Callable
 from pathlib import Path
@@ -18,6 +17,7 @@ from typing import Any
 import lightning as L
 import torch
 
+from vidar import registry
 from vidar.errors import ConfigError
 from vidar.policies.base import Policy
 from vidar.policies.replay import ReplayPolicy
@@ -96,9 +96,8 @@ def resolve_factory(factory: PolicyFactory | str) -> PolicyFactory:
     if callable(factory):
         return factory
     if isinstance(factory, str) and ":" in factory:
-        module_name, _, attr = factory.partition(":")
         try:
-            return getattr(importlib.import_module(module_name), attr)
+            return registry.import_object(factory)
         except (ImportError, AttributeError) as exc:
             raise ConfigError(f"policy_factory '{factory}' cannot be imported ({type(exc).__name__}: {exc})") from exc
     raise ConfigError(f"policy_factory must be a callable or 'package.module:function', got {factory!r}")
@@ -113,7 +112,7 @@ class AlohaEvalCallback(L.Callback):
     `skip_stages` names stage folders (e.g. `pretrain`) whose modules are not evaluated; `idm_run` gives the
     factory the run whose IDM decodes the video model's frames. Under DDP the other ranks wait for rank 0 at a
     barrier; `episode_budget_s` x `episodes` is that evaluation's longest expected time (`wait_budget_s`), which
-    `builders.build_trainer` adds to the collectives' timeout (`trainer.strategy.timeout_s: auto`).
+    `stages.build_trainer` adds to the collectives' timeout (`trainer.strategy.timeout_s: auto`).
     """
 
     def __init__(

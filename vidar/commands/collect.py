@@ -10,14 +10,6 @@ from omegaconf import DictConfig
 
 log = logging.getLogger(__name__)
 
-# Triton (torch's compiler, loaded by lightning/timm/torchvision) and Mesa's software GL (what MuJoCo renders
-# with on a CPU machine) each bring their own LLVM; triton must load first or importing it later segfaults.
-try:
-    import triton  # noqa: F401
-except ImportError:
-    pass
-
-
 def collect(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     """Collect (or resume collecting) `cfg.episodes` expert episodes into `cfg.out`; returns the summary."""
     from vidar.sim.collect import collect_episodes
@@ -25,8 +17,8 @@ def collect(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     out = Path(str(cfg.out)).expanduser()
     summary = collect_episodes(
         cfg.task, out, episodes=cfg.episodes, split=cfg.split, seed=cfg.seed, height=cfg.height, width=cfg.width,
-        frame_stride=cfg.frame_stride, instruction=cfg.get("instruction"), max_attempts=cfg.get("max_attempts", 10),
-        progress=cfg.get("progress", True),
+        frame_stride=cfg.frame_stride, instruction=cfg.get("instruction"), max_attempts=cfg.max_attempts,
+        progress=cfg.progress,
     )
     print(f"{summary['episodes']} {cfg.task} episodes in {out} ({summary['failures']} failed seeds; "
           f"{summary['wall_time_s']:.1f} s in all)")

@@ -8,12 +8,9 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from vidar.commands import load_triton_first
 from vidar.errors import VidarError
 
 log = logging.getLogger(__name__)
-
-load_triton_first()
 
 
 class EvaluationError(VidarError):
@@ -31,9 +28,9 @@ def evaluate(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         policy, cfg.task, split=cfg.split, episodes=cfg.episodes, seed=cfg.seed, out_dir=run_dir,
         camera_height=cfg.camera_height, camera_width=cfg.camera_width, max_steps=cfg.max_steps,
         video_episodes=cfg.video_episodes,
-        video_stride=cfg.get("video_stride", 2), video_view=cfg.get("video_view", "all"),
-        instruction=cfg.get("instruction"), stop_on_success=cfg.get("stop_on_success", False),
-        progress=cfg.get("progress", True), policy_name=str(cfg.policy.get("name", "policy")),
+        video_stride=cfg.video_stride, video_view=cfg.video_view,
+        instruction=cfg.get("instruction"), stop_on_success=cfg.stop_on_success,
+        progress=cfg.progress, policy_name=str(cfg.policy.get("name", "policy")),
     )
     stages = ", ".join(f"{k}: {v:.2f}" for k, v in results["stage_rates"].items())
     kept = f", {results['resumed_episodes']} kept from an earlier run" if results["resumed_episodes"] else ""

@@ -6,17 +6,17 @@ import logging
 from pathlib import Path
 from typing import Any
 
-import torch
 from omegaconf import DictConfig
 
+from vidar import builders
 from vidar.atomic import write_json
 from vidar.embodiment import get_embodiment
-from vidar.data.formats import EpisodeRef, as_episode
-from vidar.data.observation import aggregate, build_prompt
+from vidar.data.episode_ref import EpisodeRef
+from vidar.data.formats import as_episode
+from vidar.data.observation import build_prompt, unified_frame
 from vidar.data.sources import target_episodes
 from vidar.errors import ConfigError
 from vidar.policies.frames import FrameDecoder
-from vidar.policies.vidar import build_reranker
 from vidar.rerank.base import Candidates, checked_ranking
 from vidar.runs import has_idm, load_idm, load_video, video_stage_weights
 from vidar.video.io import to_uint8_frames, write_mp4, write_strip
@@ -39,13 +39,12 @@ def conditioning_episode(episode: int | str | None, data: DictConfig) -> Episode
 def generate(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     """Write K candidate videos (mp4 + PNG strip), their scores and the chosen index into `run_dir`."""
     run = Path(cfg.run).expanduser()
-    module, train_cfg = load_video(run, cfg.stage, cfg.get("device", "auto"), pretrained=cfg.get("pretrained"))
+    module, train_cfg = load_video(run, cfg.stage, cfg.device, pretrained=cfg.get("pretrained"))
     d = train_cfg.data
     source = conditioning_episode(cfg.episode, d)
     episode = source.read(instruction=cfg.instruction or d.get("instruction"), frames=[0])
     spec = episode.spec or get_embodiment(episode.embodiment)
-    first = aggregate({name: view[:1] for name, view in episode.views.items()}, spec, d.height, d.width)
-    first = torch.from_numpy(first).permute(0, 3, 1, 2).float() / 127.5 - 1
+    first = unified_frame({name: view[:1] for name, view in episode.views.items()}, spec, d.height, d.width)
     instruction = cfg.instruction or episode.instruction
     prompt = build_prompt(spec, instruction, episode.present)
     seeds = [cfg.seed + k for k in range(cfg.samples)]
@@ -54,7 +53,7 @@ def generate(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     device = next(module.parameters()).device
     videos = pipeline(first.to(device), [prompt], num_frames=cfg.num_frames or d.num_frames, seeds=seeds)[0].cpu()
 
-    ranking, reranker = None, build_reranker(cfg.get("reranker"))
+    ranking, reranker = None, builders.build_test_time_reranker(cfg.get("reranker"))
     if reranker is not None and len(seeds) > 1:
         idm_run = cfg.get("idm_run") or run
         decoder = FrameDecoder(load_idm(idm_run, device)[0]) if has_idm(idm_run) else None

@@ -9,11 +9,8 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from vidar.commands import load_triton_first
 
 log = logging.getLogger(__name__)
-
-load_triton_first()
 
 
 def serve(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
@@ -37,12 +34,12 @@ def serve(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         embodiment_of(policy), cameras=None if cameras is None else dict(cameras),
         camera_size=None if size[0] is None else size, prompt=cfg.get("prompt"),
         default_episode=EpisodeContext(str(cfg.task), int(cfg.seed), str(cfg.split)),
-        require_all_cameras=cfg.get("require_all_cameras", True), client=client,
+        require_all_cameras=cfg.require_all_cameras, client=client,
     )
     server = PolicyServer(
         policy, reader, host=str(cfg.host), port=int(cfg.port), api_key=api_key, max_batch=int(cfg.max_batch),
         max_message_bytes=int(float(cfg.max_message_mb) * 2**20), max_clients=int(cfg.max_clients),
-        max_requests=cfg.get("max_requests"), policy_name=name, idle_timeout_s=cfg.get("idle_timeout_s", 300),
+        max_requests=cfg.get("max_requests"), policy_name=name, idle_timeout_s=cfg.idle_timeout_s,
         max_bytes_per_s=None if cfg.get("max_mb_per_s") is None else float(cfg.max_mb_per_s) * 1e6,
     )
     secured = "API key required" if api_key else "no API key (loopback only)"

@@ -19,7 +19,8 @@ from vidar.data.sources import prepare_source, target_embodiment, target_source
 from vidar.embodiment import EmbodimentSpec, is_simulator
 from vidar.errors import ConfigError
 from vidar.runs import EMBODIMENT_RECORD, identity, video_module
-from vidar.stages import RUN_CONFIG, StageResult, load_weights, run_stage
+from vidar.checkpoints import RUN_CONFIG, load_weights
+from vidar.stages import StageResult, build_trainer, run_stage
 from vidar.training.distributed import require_strategy, shards_parameters
 from vidar.video.cache import EncodingCache, backbone_key
 
@@ -86,7 +87,7 @@ def train_video(cfg: DictConfig, run_dir: Path) -> list[StageResult]:
         datamodule = video_datamodule(stage_sources(name, stage, cfg.data), cfg)
         results.append(run_stage(
             name, module, datamodule, run_dir / "video" / name,
-            lambda folder, steps=stage.max_steps: builders.build_trainer(
+            lambda folder, steps=stage.max_steps: build_trainer(
                 cfg, folder, steps, cfg.video.get("ema_decay"), model=backbone),
             identity(cfg.backbone),
         ))
@@ -122,7 +123,7 @@ def train_idm(cfg: DictConfig, run_dir: Path, spec: EmbodimentSpec | None = None
     )
     result = run_stage(
         "idm", module, datamodule, run_dir / "idm",
-        lambda folder: builders.build_trainer(cfg, folder, settings.get("max_steps", 1000), model=model),
+        lambda folder: build_trainer(cfg, folder, settings.get("max_steps", 1000), model=model),
         identity(cfg.idm),
     )
     if rank_zero_only.rank == 0:

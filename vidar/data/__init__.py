@@ -5,12 +5,13 @@ The datamodules import Lightning, so they load on first use (`vidar.data.VideoDa
 
 from typing import Any
 
-from vidar.data.clips import ClipDataset, FrameDataset, clip_frame_indices, clip_span, max_clip_start, to_model_range
+from vidar.data.clips import ClipDataset, FrameDataset, clip_frame_indices, clip_span, max_clip_start
 from vidar.data.episode import Episode
-from vidar.data.formats import EpisodeRef, detect_format, open_episodes
+from vidar.data.episode_ref import EpisodeRef
+from vidar.data.formats import detect_format, open_episodes
 from vidar.data.hdf5 import list_episodes, read_episode, read_episode_meta, write_episode
 from vidar.data.mixture import dataset_probabilities, mixture_sampler
-from vidar.data.observation import aggregate, build_prompt, layout, resize
+from vidar.data.observation import aggregate, build_prompt, layout, resize, to_model_range, unified_frame
 from vidar.data.synthetic import ensure_synthetic_dataset, make_synthetic_episode, render_views, synthetic_trajectory
 from vidar.embodiment import ALOHA, CameraSpec, EmbodimentSpec, get_embodiment
 
@@ -46,6 +47,7 @@ __all__ = [
     "split_episodes",
     "synthetic_trajectory",
     "to_model_range",
+    "unified_frame",
     "write_episode",
 ]
 

@@ -13,8 +13,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from vidar.data.formats import EpisodeRef, as_episode
-from vidar.data.observation import aggregate, build_prompt, layout
+from vidar.data.episode_ref import EpisodeRef
+from vidar.data.formats import as_episode
+from vidar.data.observation import aggregate, build_prompt, layout, to_model_range
 from vidar.embodiment import EmbodimentSpec
 from vidar.errors import ConfigError, DataError
 
@@ -97,12 +98,6 @@ def episode_cache_bytes(episode_cache_mb: float, cache: bool | None = None) -> i
             f"data.episode_cache_mb must be a finite number of MB >= 0 (0: no cache), got {episode_cache_mb!r}"
         )
     return int(episode_cache_mb * 2**20)
-
-
-def to_model_range(frames: np.ndarray) -> torch.Tensor:
-    """uint8 [..., H, W, 3] -> float32 [..., 3, H, W] in [-1, 1]."""
-    x = torch.from_numpy(np.ascontiguousarray(frames)).movedim(-1, -3)
-    return x.float().div_(127.5).sub_(1.0)
 
 
 class _EpisodeStore:

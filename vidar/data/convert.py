@@ -25,7 +25,8 @@ import numpy as np
 
 from vidar.atomic import plain_dir_mode, write_json
 from vidar.data.episode import Episode
-from vidar.data.formats import EpisodeRef, detect_format, open_episodes
+from vidar.data.episode_ref import EpisodeRef
+from vidar.data.formats import detect_format, open_episodes
 from vidar.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)

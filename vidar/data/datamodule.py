@@ -14,7 +14,7 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
 from vidar.data.augment import AugmentedDataset, FrameAugment
 from vidar.data.clips import ClipDataset, FrameDataset, episode_cache_bytes
-from vidar.data.formats import EpisodeRef
+from vidar.data.episode_ref import EpisodeRef
 from vidar.data.mixture import mixture_sampler
 from vidar.data.sources import SOURCE_KEYS, source_episodes
 from vidar.errors import DataError

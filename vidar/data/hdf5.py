@@ -16,8 +16,8 @@ import numpy as np
 
 from vidar.atomic import atomic_path
 from vidar.data.episode import Episode
-from vidar.data.formats import EpisodeRef, SourceOptions
-from vidar.embodiment import get_embodiment, spec_from_dict
+from vidar.data.episode_ref import EpisodeRef, SourceOptions
+from vidar.embodiment import ALOHA, get_embodiment, spec_from_dict
 from vidar.errors import DataError
 
 log = logging.getLogger(__name__)
@@ -26,7 +26,7 @@ IMAGES = "/observations/images"
 QPOS = "/observations/qpos"
 QVEL = "/observations/qvel"
 ACTION = "/action"
-ACT_FPS = 50.0
+ACT_FPS = ALOHA.control_hz  # ACT's recorder stores every control step of an ALOHA
 
 
 def write_episode(path: str | Path, episode: Episode, compress: bool = True) -> Path:

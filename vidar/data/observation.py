@@ -68,6 +68,18 @@ def aggregate(views: dict[str, np.ndarray], spec: EmbodimentSpec, height: int, w
     return out
 
 
+def to_model_range(frames: np.ndarray) -> torch.Tensor:
+    """uint8 [..., H, W, 3] -> float32 [..., 3, H, W] in [-1, 1]: how every model in vidar takes pixels."""
+    x = torch.from_numpy(np.ascontiguousarray(frames)).movedim(-1, -3)
+    return x.float().div_(127.5).sub_(1.0)
+
+
+def unified_frame(views: dict[str, np.ndarray], spec: EmbodimentSpec, height: int, width: int) -> torch.Tensor:
+    """Camera images {view: uint8 [..., H, W, 3]} -> the unified frame as the video model takes it, float32
+    [..., 3, height, width] in [-1, 1] (`aggregate`, then `to_model_range`)."""
+    return to_model_range(aggregate(views, spec, height, width))
+
+
 def build_prompt(spec: EmbodimentSpec, task: str, present: tuple[str, ...] | None = None) -> str:
     """The paper's prompt: style and the roles of the views that exist (`present`; all by default), then robot
     and task."""

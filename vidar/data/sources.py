@@ -13,17 +13,16 @@ from typing import Any
 
 from omegaconf import DictConfig
 
+from vidar import registry
 from vidar.errors import ConfigError
 from vidar.nodes import plain
 
 log = logging.getLogger(__name__)
 
 
-GENERATORS = ("synthetic", "sim")
-
-
 def generate_source(root: Path, generate: dict[str, Any]) -> None:
-    """Make the missing episodes of a source: rendered synthetic ones, or scripted simulator demos.
+    """Make the missing episodes of a source with the generator `generate.kind` names (`vidar.generators`:
+    `synthetic`, rendered by numpy, and `sim`, scripted demos from the simulator, built in).
 
     A lock file beside the folder makes concurrent processes (DDP ranks, SLURM tasks, parallel sweep
     jobs sharing a cache) take turns: the first one generates, the others then find the episodes made.
@@ -37,17 +36,12 @@ def generate_source(root: Path, generate: dict[str, Any]) -> None:
 
 def _generate(root: Path, generate: dict[str, Any]) -> None:
     settings = dict(generate)
-    kind = settings.pop("kind", "synthetic")
-    if kind == "synthetic":
-        from vidar.data.synthetic import ensure_synthetic_dataset
-
-        ensure_synthetic_dataset(root, **settings)
-    elif kind == "sim":
-        from vidar.sim.collect import collect_episodes
-
-        collect_episodes(out=root, **settings)
-    else:
-        raise ConfigError(f"data generate.kind={kind!r} is not one of {', '.join(GENERATORS)}")
+    kind = str(settings.pop("kind", "synthetic"))
+    known = registry.list_names("generator")
+    if kind not in known:
+        raise ConfigError(f"data generate.kind={kind!r} is not one of {', '.join(known)} (episode generators "
+                          "register under the entry-point group vidar.generators)")
+    registry.load("generator", kind)(root, **settings)
 
 
 SOURCE_KEYS = ("instruction", "weight", "format", "cameras", "episodes", "embodiment", "robot", "keys")
@@ -93,7 +87,8 @@ def target_source(data: DictConfig) -> dict[str, Any]:
 def source_episodes(source: dict[str, Any], embodiment: Any = None) -> list[Any]:
     """The episodes of a prepared source as EpisodeRefs, in any format; `embodiment` is the default for a
     source that names none (None: the data's own)."""
-    from vidar.data.formats import AUTO, open_episodes
+    from vidar.data.episode_ref import AUTO
+    from vidar.data.formats import open_episodes
 
     own = source.get("embodiment")
     return open_episodes(source["root"], source.get("format") or "auto", source.get("cameras"),

@@ -7,13 +7,13 @@ from pathlib import Path
 
 import numpy as np
 
-from vidar.embodiment import get_embodiment
+from vidar.embodiment import ALOHA, get_embodiment
 from vidar.data.episode import Episode
 from vidar.data.hdf5 import write_episode
 
 log = logging.getLogger(__name__)
 
-FPS = 50.0
+FPS = ALOHA.control_hz  # the synthetic episodes are ALOHA-shaped (14 actions, three views)
 _ARM_COLOURS = (np.array([220.0, 60.0, 50.0]), np.array([50.0, 90.0, 230.0]))
 _GRIPPER_COLOURS = (np.array([250.0, 220.0, 40.0]), np.array([40.0, 230.0, 120.0]))
 

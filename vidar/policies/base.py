@@ -29,34 +29,21 @@ built-ins (`scripted`, `replay`, `vidar`) register exactly so; a node's `name` m
 from __future__ import annotations
 
 import copy
-import importlib
 import logging
 from collections.abc import Callable, Sequence
-from typing import Any, Protocol, TypeVar, runtime_checkable
+from typing import Any, TypeVar
 
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from vidar import registry
 from vidar.errors import ConfigError, PluginError
-from vidar.protocol import EpisodeContext, Observation, embodiment_of
+from vidar.protocol import EpisodeContext, Observation, Policy, embodiment_of
 
 __all__ = ["ChunkedPlan", "EpisodeContext", "Observation", "Policy", "act_batch", "attempt", "build_policy", "embodiment_of", "fork", "unwrap"]
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
-
-
-@runtime_checkable
-class Policy(Protocol):
-    """Anything with `reset` and `act`; optionally `imagined_frames` (see the module docstring)."""
-
-    def reset(self, context: EpisodeContext) -> None:
-        """Start a new episode (scene seed, split, task and instruction in `context`)."""
-
-    def act(self, observation: Observation, instruction: str) -> np.ndarray:
-        """The next chunk of actions, float [n, action_dim] of its embodiment, executed open-loop; n = 0 ends
-        the episode."""
 
 
 PolicyFactory = Callable[[DictConfig], Policy]
@@ -149,8 +136,7 @@ def build_policy(node: DictConfig | dict | str) -> Policy:
 
 
 def _import_factory(path: str) -> PolicyFactory:
-    module_name, _, attr = path.partition(":")
     try:
-        return getattr(importlib.import_module(module_name), attr)
+        return registry.import_object(path)
     except (ImportError, AttributeError) as exc:
         raise ConfigError(f"policy '{path}': cannot import the factory ({type(exc).__name__}: {exc})") from exc

@@ -10,14 +10,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from vidar.data.observation import to_model_range
 from vidar.errors import ConfigError
-from vidar.protocol import CONTROL_HZ
-
-CONTROL_FPS = CONTROL_HZ
-"""The default control rate to interpolate to (the ALOHA simulator's); policies pass their embodiment's."""
+from vidar.protocol import CONTROL_HZ  # the default rate to interpolate to; policies pass their embodiment's
 
 
-def to_control_rate(actions: np.ndarray, times: np.ndarray, rate: float = CONTROL_FPS) -> np.ndarray:
+def to_control_rate(actions: np.ndarray, times: np.ndarray, rate: float = CONTROL_HZ) -> np.ndarray:
     """Actions [T, A] at `times` (seconds, increasing, from 0) -> one per control step [floor(times[-1] rate) + 1, A].
 
     Step n runs at n / rate seconds; its action is interpolated linearly between the frames around it.
@@ -35,7 +33,7 @@ def to_control_rate(actions: np.ndarray, times: np.ndarray, rate: float = CONTRO
     return np.stack(columns, axis=1).astype(np.float32)
 
 
-def steps_of(frames: int, fps: float, rate: float = CONTROL_FPS) -> int:
+def steps_of(frames: int, fps: float, rate: float = CONTROL_HZ) -> int:
     """Control steps spanned by `frames` frame intervals at `fps` (e.g. 8 frames at 10 fps: 40 steps)."""
     return int(round(frames * rate / fps))
 
@@ -64,7 +62,7 @@ class FrameDecoder:
     def __call__(self, frames: np.ndarray | torch.Tensor) -> torch.Tensor:
         """float32 actions [T, A] on the CPU."""
         if isinstance(frames, np.ndarray):
-            x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float().div_(127.5).sub_(1.0)
+            x = to_model_range(frames)
         else:
             x = frames.float()
         out = [self.model.predict(x[i:i + self.batch_size].to(self.device), self.precision).cpu()

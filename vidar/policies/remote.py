@@ -18,11 +18,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from omegaconf import DictConfig
 
+from vidar import wire
 from vidar.embodiment import ALOHA
 from vidar.errors import ConfigError, VidarError
 from vidar.policies.base import Policy
 from vidar.protocol import EpisodeContext, Observation
-from vidar.serve import wire
 
 if TYPE_CHECKING:
     from websockets.sync.client import ClientConnection

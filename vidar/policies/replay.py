@@ -12,7 +12,7 @@ from omegaconf import DictConfig
 from vidar.embodiment import EmbodimentSpec, get_embodiment
 from vidar.errors import ConfigError
 from vidar.policies.base import ChunkedPlan, Policy
-from vidar.policies.frames import CONTROL_FPS, FrameDecoder, to_control_rate
+from vidar.policies.frames import FrameDecoder, to_control_rate
 from vidar.protocol import EpisodeContext, Observation
 
 if TYPE_CHECKING:
@@ -59,7 +59,7 @@ class ReplayPolicy:
         self._frames = np.zeros((0, self.height, self.width, 3), dtype=np.uint8)
 
     def reset(self, context: EpisodeContext) -> None:
-        """Record the expert's episode for this seed, and turn its frames into a 50 Hz action plan."""
+        """Record the expert's episode for this seed, and turn its frames into an action plan at the control rate."""
         from vidar.data.observation import aggregate
         from vidar.sim.experts import record_expert_episode
 
@@ -72,8 +72,8 @@ class ReplayPolicy:
                         context.task, context.seed)
         self._frames = aggregate(episode.views, self.spec, self.height, self.width)
         actions = self.predict(self._frames)
-        times = np.arange(len(actions)) * self.frame_stride / CONTROL_FPS
-        self._plan.start(to_control_rate(actions, times))
+        times = np.arange(len(actions)) * self.frame_stride / self.spec.control_hz  # the simulator's steps
+        self._plan.start(to_control_rate(actions, times, self.spec.control_hz))
 
     def predict(self, frames: np.ndarray) -> np.ndarray:
         """The IDM's real-unit actions float32 [T, 14] for aggregated uint8 frames [T, H, W, 3]."""

@@ -98,8 +98,6 @@ class RequestReader:
 
     def read(self, message: Any) -> Request:
         """The request in a decoded message."""
-        from vidar.sim.env import Observation
-
         if not isinstance(message, Mapping):
             raise BadRequest(f"a request must be a map with `images`, `state` and `prompt`, got {type(message).__name__}")
         images = self.images(message.get("images"))

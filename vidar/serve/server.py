@@ -33,10 +33,10 @@ from websockets.asyncio.server import Request as HttpRequest
 from websockets.asyncio.server import Response, ServerConnection, serve
 from websockets.frames import CloseCode
 
+from vidar import wire
 from vidar.errors import ConfigError, VidarError
 from vidar.policies.base import Policy, act_batch, embodiment_of, fork, unwrap
 from vidar.protocol import check_chunk
-from vidar.serve import wire
 from vidar.serve.messages import BadRequest, Request, RequestReader
 
 log = logging.getLogger(__name__)

@@ -7,7 +7,10 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-try:  # triton and Mesa's software GL each carry an LLVM: triton must load first, or importing it later segfaults
+# Triton (torch's compiler, which lightning, timm and torchvision load) and Mesa's software GL (what MuJoCo
+# renders with on a CPU machine) each bring their own LLVM: triton must load first, or importing it later
+# segfaults. MuJoCo is imported only inside this package, so this is the one place that needs it.
+try:
     import triton  # noqa: F401
 except ImportError:
     pass

@@ -47,6 +47,12 @@ def existing_episodes(out: Path) -> dict[int, Path]:
     return found
 
 
+def generate_source(root: str | Path, **settings: Any) -> dict[str, Any]:
+    """The `sim` episode generator (`data.generate.kind: sim`, entry point `vidar.generators`): collect the
+    source's missing expert episodes into `root`; `settings` are `collect_episodes`'s."""
+    return collect_episodes(out=root, **settings)
+
+
 def collect_episodes(
     task: str,
     out: str | Path,

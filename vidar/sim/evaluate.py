@@ -12,7 +12,7 @@ import os
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -20,10 +20,7 @@ from tqdm.auto import tqdm
 from vidar.atomic import write_json
 from vidar.embodiment import ALOHA, is_simulator
 from vidar.errors import ConfigError, VidarError
-from vidar.protocol import EpisodeContext, check_chunk, embodiment_of
-
-if TYPE_CHECKING:
-    from vidar.policies.base import Policy
+from vidar.protocol import EpisodeContext, Policy, check_chunk, embodiment_of
 
 log = logging.getLogger(__name__)
 

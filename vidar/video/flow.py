@@ -4,7 +4,7 @@ Convention (the paper's): t in [0, 1], x_0 ~ N(0, I) is noise, x_1 is data,
 x_t = t x_1 + (1 - t) x_0, and the network predicts v = x_1 - x_0. Sampling integrates
 dx/dt = v(x_t, t) from t = 0 to t = 1. diffusers' flow-matching models use sigma = 1 - t,
 timesteps sigma * 1000 and v_diffusers = noise - data = -v; adapters convert at their boundary
-with the functions at the end of this module.
+with the functions of `vidar.backbones.diffusers_time`.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from vidar.backbones.diffusers_time import from_diffusers_sigma, to_diffusers_sigma, to_diffusers_velocity
 from vidar.errors import ConfigError
 
 Velocity = Callable[[Tensor, Tensor], Tensor]
@@ -181,34 +182,4 @@ def sampler(name: str) -> Callable[..., Tensor]:
 def classifier_free_guidance(conditional: Tensor, unconditional: Tensor, scale: float) -> Tensor:
     """v_uncond + scale (v_cond - v_uncond); scale 1 is the conditional velocity."""
     return unconditional + scale * (conditional - unconditional)
-
-
-# --- conversion to diffusers' flow-matching convention -------------------------------------------
-
-DIFFUSERS_TIMESTEP_SCALE = 1000.0
-
-
-def to_diffusers_sigma(t: Tensor) -> Tensor:
-    """Our time t -> diffusers' noise level sigma = 1 - t."""
-    return 1 - t
-
-
-def from_diffusers_sigma(sigma: Tensor) -> Tensor:
-    """diffusers' sigma -> our time t = 1 - sigma."""
-    return 1 - sigma
-
-
-def to_diffusers_timestep(t: Tensor) -> Tensor:
-    """Our time t -> diffusers' model timestep (1 - t) * 1000."""
-    return to_diffusers_sigma(t) * DIFFUSERS_TIMESTEP_SCALE
-
-
-def from_diffusers_velocity(v: Tensor) -> Tensor:
-    """diffusers' prediction (noise - data) -> our velocity (data - noise)."""
-    return -v
-
-
-def to_diffusers_velocity(v: Tensor) -> Tensor:
-    """Our velocity (data - noise) -> diffusers' prediction (noise - data)."""
-    return -v
 

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from vidar.data.formats import EpisodeRef, SourceOptions
+from vidar.data.episode_ref import EpisodeRef, SourceOptions
 from vidar.data.lerobot import layout as L
 from vidar.data.lerobot.video import open_reader
 from vidar.embodiment import EmbodimentSpec, from_lerobot_info, get_embodiment

@@ -1,12 +1,5 @@
-"""`vidar`: the method itself, pi = I o G with test-time scaling.
-
-From the latest observation (three views -> one unified frame) and the instruction, G imagines K
-candidate futures in one batched call, the reranker keeps one, the IDM reads an action from each of its
-frames, and the actions, interpolated from the clip rate to 50 Hz, are executed. Two modes:
-- `open_loop`: the whole imagined video is executed before the next plan (the paper's real robot);
-- `receding_horizon`: only the first `replan_every` frames are executed, then G plans again from the
-  observation reached (the authors' simulator client).
-"""
+"""The Vidar policy itself: plan K imagined futures in one batched call, keep the reranker's pick, execute
+its decoded actions (see the package docstring for the two modes)."""
 
 from __future__ import annotations
 
@@ -15,19 +8,18 @@ import logging
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
 
 from vidar.data.clips import clip_frame_times
+from vidar.data.observation import layout, build_prompt, unified_frame
 from vidar.embodiment import EmbodimentSpec, get_embodiment
-from vidar.data.observation import aggregate, build_prompt, layout
 from vidar.errors import ConfigError
-from vidar.policies.base import Policy, attempt, unwrap
+from vidar.policies.base import attempt, unwrap
 from vidar.policies.frames import FrameDecoder, module_device, steps_of, to_control_rate
+from vidar.policies.vidar.settings import MODES
 from vidar.protocol import EpisodeContext, Observation
 from vidar.rerank.base import Candidates, Reranker, checked_ranking
 from vidar.video.io import to_uint8_frames
@@ -36,8 +28,6 @@ if TYPE_CHECKING:
     from vidar.video.pipeline import VideoPipeline
 
 log = logging.getLogger(__name__)
-
-MODES = ("open_loop", "receding_horizon")
 
 
 @dataclass
@@ -192,8 +182,7 @@ class VidarPolicy:
 
     def observe(self, images: dict[str, np.ndarray]) -> torch.Tensor:
         """Camera images {name: uint8 [H, W, 3]} -> the unified frame [3, height, width] in [-1, 1]."""
-        frame = aggregate(images, self.spec, self.height, self.width)
-        return torch.from_numpy(frame).permute(2, 0, 1).float().div(127.5).sub(1.0)
+        return unified_frame(images, self.spec, self.height, self.width)
 
     def plan(self, images: dict[str, np.ndarray], instruction: str) -> Plan:
         """K candidates from the unified frame of `images`, the reranker's pick, its actions at 50 Hz."""
@@ -259,61 +248,3 @@ class VidarPolicy:
         timing = {"generation": generation, "rerank": reranked - start, "decode": done - reranked,
                   "total": generation + done - start}
         return Plan(videos, chosen, scores, details, plan, timing)
-
-
-def build_reranker(node: DictConfig | None) -> Reranker | None:
-    """The reranker a policy node names (`reranker.name`; `none` or null: no test-time scaling)."""
-    from vidar import builders
-
-    if node is None or node.get("name") in (None, "none"):
-        return None
-    return builders.build_reranker(node)
-
-
-def from_parts(module, idm: torch.nn.Module, data: DictConfig, node: DictConfig | dict,
-               embodiment: str | EmbodimentSpec | None = None) -> VidarPolicy:
-    """A VidarPolicy over a live video module and IDM (the training callback), or ones loaded from runs.
-
-    `data` is the video run's data node (clip rate, frame size); `node` the policy settings; `embodiment` the
-    robot it acts for (the IDM's run's; by default the one data.embodiment names, `auto` being the simulator's).
-    """
-    node = node if OmegaConf.is_config(node) else OmegaConf.create(node)
-    pipeline = module.pipeline(steps=node.get("steps"), guidance_scale=node.get("guidance_scale"),
-                               shift=node.get("shift"), sampler=node.get("sampler"),
-                               max_batch=node.get("max_batch"), precision=str(node.get("precision") or "auto"))
-    decoder = FrameDecoder(idm, precision=str(node.get("idm_precision") or "32"))
-    return VidarPolicy(
-        pipeline, decoder, build_reranker(node.get("reranker")),
-        height=node.get("height") or data.height, width=node.get("width") or data.width,
-        num_frames=node.get("num_frames") or data.num_frames, fps=data.fps,
-        candidates=node.get("candidates", 4), mode=str(node.get("mode", "receding_horizon")),
-        replan_every=node.get("replan_every"), seed=node.get("seed", 0),
-        embodiment=embodiment if embodiment is not None else simulator_default(data.get("embodiment")),
-    )
-
-
-def simulator_default(name: str | None) -> str:
-    """The embodiment a policy evaluated in the simulator acts for when the config says `auto`: the simulator's."""
-    from vidar.embodiment import SIMULATOR
-
-    return SIMULATOR if name in (None, "auto") else str(name)
-
-
-def build(node: DictConfig) -> Policy:
-    """policy=vidar policy.run=RUN [policy.idm_run=RUN2]: the run's video model and IDM (or another run's)."""
-    from vidar.runs import has_idm, load_idm, load_video, run_embodiment
-
-    if not node.get("run"):
-        raise ConfigError("policy=vidar needs policy.run=RUN, a `python -m vidar train` run with a trained video "
-                          "model (video/<stage>/weights.safetensors); policy.idm_run=RUN2 takes the IDM of another run")
-    idm_run = node.get("idm_run") or node.run
-    if not has_idm(idm_run):
-        raise ConfigError(f"{Path(str(idm_run)) / 'idm'} holds no trained IDM; train one (python -m vidar train "
-                          f"target=idm hydra.run.dir={idm_run}) or name another run with policy.idm_run=RUN")
-    module, cfg = load_video(node.run, node.get("stage"), node.get("device"), pretrained=node.get("pretrained"))
-    idm, idm_cfg = load_idm(idm_run, node.get("device"))
-    if (idm_cfg.data.height, idm_cfg.data.width) != (cfg.data.height, cfg.data.width):
-        raise ConfigError(f"the IDM of {idm_run} reads {idm_cfg.data.height}x{idm_cfg.data.width} frames but the "
-                          f"video model of {node.run} imagines {cfg.data.height}x{cfg.data.width}; "
-                          "use runs of one size")
-    return from_parts(module, idm, cfg.data, node, run_embodiment(idm_run, idm_cfg))

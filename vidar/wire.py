@@ -1,4 +1,5 @@
-"""The wire format of `vidar serve`: msgpack with numpy arrays, byte-compatible with openpi-client.
+"""The wire format of `vidar serve` and its client `policy=remote`: msgpack with numpy arrays, byte-compatible
+with openpi-client (below both, so neither imports the other).
 
 An array travels as the map `{"__ndarray__": True, "data": <raw bytes>, "dtype": "<f4", "shape": [..]}`
 and a numpy scalar as `{"__npgeneric__": True, "data": <value>, "dtype": ".."}`, the encoding of
