@@ -112,7 +112,7 @@ def attempt(function: Callable[..., T], *args: Any) -> T | Exception:
 
 
 def unwrap(outcome: T | Exception) -> T:
-    """An `act_batch` entry as act() returns it: the exception raised."""
+    """An `act_batch` entry as act() gives it: the chunk, or its exception raised."""
     if isinstance(outcome, Exception):
         raise outcome
     return outcome

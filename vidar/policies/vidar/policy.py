@@ -186,7 +186,7 @@ class VidarPolicy:
 
     def plan(self, images: dict[str, np.ndarray], instruction: str) -> Plan:
         """K candidates from the unified frame of `images`, the reranker's pick, its actions at 50 Hz."""
-        return self.plan_batch([self], [images], [instruction])[0]
+        return unwrap(self.plan_batch([self], [images], [instruction])[0])
 
     def seeds(self) -> list[int]:
         """The K seeds of the next plan: from the scene seed and the chunk index, so episodes reproduce."""
