@@ -1,6 +1,7 @@
 # python -m vidar collect: record scripted demonstrations in the simulator as ACT-layout HDF5 episodes.
 defaults:
   - hydra/vidar: plain
+  - render: sim
   - _self_
 
 task: transfer_cube        # transfer_cube | insertion
@@ -8,9 +9,9 @@ episodes: 50               # successful episodes to keep (failed expert seeds ar
 out: data/${task}          # episode_0000.hdf5 ... and collect.json; rerun to resume
 split: clean               # clean | unseen_background | randomized
 seed: 0                    # first seed; episode i uses seed + i (later when seeds fail)
-height: 120                # per-camera render size
-width: 160
-frame_stride: 5            # keep every k-th 50 Hz step: 5 -> 10 Hz (the video model works at 8 fps)
+height: ${render.height}   # per-camera render size (conf/render/sim.yaml)
+width: ${render.width}
+frame_stride: ${render.frame_stride}   # keep every k-th 50 Hz step: 5 -> 10 Hz (the video model works at 8 fps)
 instruction: null          # null = the task's default instruction
 max_attempts: 10           # stop after this many failed seeds in a row
 progress: true

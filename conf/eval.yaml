@@ -1,6 +1,7 @@
 # python -m vidar eval: roll a policy out in the MuJoCo ALOHA simulator on fixed seeds.
 defaults:
   - hydra/vidar: command
+  - render: sim
   - policy: scripted
   - reranker: heuristic    # what policy=vidar ranks its K candidates with (heuristic | action | none | clip | vlm)
   - _self_
@@ -10,8 +11,8 @@ split: clean               # clean | unseen_background | randomized
 episodes: 10
 seed: 100000               # episode k uses seed + k; far from collection seeds (0, 1, ...)
 instruction: null          # null = the task's default instruction
-camera_height: 120         # per-camera render size: the size the training episodes were recorded at
-camera_width: 160
+camera_height: ${render.height}   # per-camera render size (conf/render/sim.yaml): the training episodes'
+camera_width: ${render.width}
 max_steps: 400             # simulator steps per episode (50 Hz)
 stop_on_success: false     # end an episode once the top reward stage is reached
 video_episodes: 2          # the first N rollouts are written as mp4 (videos/)

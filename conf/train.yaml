@@ -4,6 +4,7 @@ defaults:
   - backbone: tiny_dit
   - idm: resnet
   - reranker: heuristic
+  - render: sim
   - data: sim
   - stage: [pretrain, finetune]
   - trainer: cpu

@@ -26,8 +26,8 @@ aloha_eval:
   split: clean
   episodes: 2
   seed: 100000                    # far from collection seeds (0, 1, ...)
-  camera_height: ${oc.select:data.render.height,120}   # per-camera render size: the training episodes'
-  camera_width: ${oc.select:data.render.width,160}
+  camera_height: ${render.height}   # per-camera render size: the training episodes'
+  camera_width: ${render.width}
   max_steps: 400
   video_episodes: 1
   video_stride: 2                 # one video frame every N steps

@@ -15,37 +15,33 @@ embodiment: auto                          # a registered robot (aloha, aloha_rea
                                           # dataset's meta/info.json: robot type, cameras, state and action names, fps)
 robot: null                               # the robot's text in the prompt (null: the embodiment's)
 keys: null                                # LeRobot feature names of {state, action} (null: observation.state, action)
-render:                                   # how every simulator source below is recorded
-  height: 120                             # per-camera render size
-  width: 160
-  frame_stride: 5                         # 10 Hz stored; clips are taken at data.fps
 generate:                                 # collect the missing episodes; null: a missing folder is an error
   kind: sim
   task: transfer_cube
   episodes: 8
   split: clean
   seed: 0
-  height: ${data.render.height}
-  width: ${data.render.width}
-  frame_stride: ${data.render.frame_stride}
+  height: ${render.height}
+  width: ${render.width}
+  frame_stride: ${render.frame_stride}    # conf/render/sim.yaml: 10 Hz stored; clips are taken at data.fps
 mixture:                                  # embodied pre-training: other tasks and scenes, in proportion to size
   - root: ${data.cache}/sim/insertion
     weight: null
-    generate: {kind: sim, task: insertion, episodes: 4, split: clean, seed: 0, height: '${data.render.height}', width: '${data.render.width}', frame_stride: '${data.render.frame_stride}'}
+    generate: {kind: sim, task: insertion, episodes: 4, split: clean, seed: 0, height: '${render.height}', width: '${render.width}', frame_stride: '${render.frame_stride}'}
   - root: ${data.cache}/sim/transfer_cube_randomized
     weight: null
-    generate: {kind: sim, task: transfer_cube, episodes: 4, split: randomized, seed: 1000, height: '${data.render.height}', width: '${data.render.width}', frame_stride: '${data.render.frame_stride}'}
+    generate: {kind: sim, task: transfer_cube, episodes: 4, split: randomized, seed: 1000, height: '${render.height}', width: '${render.width}', frame_stride: '${render.frame_stride}'}
 idm_eval:                                 # held-out splits the IDM is scored on (idm/metrics.json), by name;
                                           # data.idm_eval=null turns them off (nothing collected or scored)
   clean:
     root: ${data.cache}/sim/heldout/transfer_cube_clean
-    generate: {kind: sim, task: transfer_cube, episodes: 2, split: clean, seed: 500, height: '${data.render.height}', width: '${data.render.width}', frame_stride: '${data.render.frame_stride}'}
+    generate: {kind: sim, task: transfer_cube, episodes: 2, split: clean, seed: 500, height: '${render.height}', width: '${render.width}', frame_stride: '${render.frame_stride}'}
   unseen_background:
     root: ${data.cache}/sim/heldout/transfer_cube_unseen_background
-    generate: {kind: sim, task: transfer_cube, episodes: 2, split: unseen_background, seed: 600, height: '${data.render.height}', width: '${data.render.width}', frame_stride: '${data.render.frame_stride}'}
+    generate: {kind: sim, task: transfer_cube, episodes: 2, split: unseen_background, seed: 600, height: '${render.height}', width: '${render.width}', frame_stride: '${render.frame_stride}'}
   randomized:
     root: ${data.cache}/sim/heldout/transfer_cube_randomized
-    generate: {kind: sim, task: transfer_cube, episodes: 2, split: randomized, seed: 2000, height: '${data.render.height}', width: '${data.render.width}', frame_stride: '${data.render.frame_stride}'}
+    generate: {kind: sim, task: transfer_cube, episodes: 2, split: randomized, seed: 2000, height: '${render.height}', width: '${render.width}', frame_stride: '${render.frame_stride}'}
 num_frames: 8            # frames per clip, the first one is the conditioning observation
 fps: 10                  # clips at the stored 10 Hz (frame_stride 5); the paper uses 8 where the stored rate allows
 height: 72               # aggregated frame (640x720 at full scale)

@@ -18,14 +18,14 @@ target: video
 
 data:
   root: ${data.cache}/sim/fewshot/transfer_cube_clean
-  generate: {kind: sim, task: transfer_cube, episodes: 20, split: clean, seed: 0, height: 120, width: 160, frame_stride: 5}
+  generate: {kind: sim, task: transfer_cube, episodes: 20, split: clean, seed: 0, height: '${render.height}', width: '${render.width}', frame_stride: '${render.frame_stride}'}
   episodes: [0, 1, 2, 3, 16, 17, 18, 19]   # N = 4, then the 4 held out
   val_episodes: 4
   mixture:
     - root: ${data.cache}/sim/fewshot/insertion
-      generate: {kind: sim, task: insertion, episodes: 16, split: clean, seed: 0, height: 120, width: 160, frame_stride: 5}
+      generate: {kind: sim, task: insertion, episodes: 16, split: clean, seed: 0, height: '${render.height}', width: '${render.width}', frame_stride: '${render.frame_stride}'}
     - root: ${data.cache}/sim/fewshot/transfer_cube_randomized
-      generate: {kind: sim, task: transfer_cube, episodes: 16, split: randomized, seed: 1000, height: 120, width: 160, frame_stride: 5}
+      generate: {kind: sim, task: transfer_cube, episodes: 16, split: randomized, seed: 1000, height: '${render.height}', width: '${render.width}', frame_stride: '${render.frame_stride}'}
   idm_eval: null
 
 video:

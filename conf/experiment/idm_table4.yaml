@@ -13,19 +13,19 @@ target: idm
 
 data:
   root: ${data.cache}/sim/table4/transfer_cube_clean
-  generate: {kind: sim, task: transfer_cube, episodes: 60, split: clean, seed: 0, height: 120, width: 160, frame_stride: 5}
+  generate: {kind: sim, task: transfer_cube, episodes: 60, split: clean, seed: 0, height: '${render.height}', width: '${render.width}', frame_stride: '${render.frame_stride}'}
   val_episodes: 4
   episode_cache_mb: 256   # keep whole aggregated episodes (72x64: 1.1 MB each): one HDF5 read per episode, not per frame
   idm_eval:
     clean:
       root: ${data.cache}/sim/table4/heldout_clean
-      generate: {kind: sim, task: transfer_cube, episodes: 8, split: clean, seed: 500, height: 120, width: 160, frame_stride: 5}
+      generate: {kind: sim, task: transfer_cube, episodes: 8, split: clean, seed: 500, height: '${render.height}', width: '${render.width}', frame_stride: '${render.frame_stride}'}
     unseen_background:
       root: ${data.cache}/sim/table4/heldout_unseen_background
-      generate: {kind: sim, task: transfer_cube, episodes: 8, split: unseen_background, seed: 600, height: 120, width: 160, frame_stride: 5}
+      generate: {kind: sim, task: transfer_cube, episodes: 8, split: unseen_background, seed: 600, height: '${render.height}', width: '${render.width}', frame_stride: '${render.frame_stride}'}
     randomized:
       root: ${data.cache}/sim/table4/heldout_randomized
-      generate: {kind: sim, task: transfer_cube, episodes: 8, split: randomized, seed: 2000, height: 120, width: 160, frame_stride: 5}
+      generate: {kind: sim, task: transfer_cube, episodes: 8, split: randomized, seed: 2000, height: '${render.height}', width: '${render.width}', frame_stride: '${render.frame_stride}'}
 
 idm:
   optim:

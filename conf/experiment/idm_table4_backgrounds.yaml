@@ -10,4 +10,4 @@ idm:
   train:
     extra_data:
       - root: ${data.cache}/sim/table4/transfer_cube_randomized
-        generate: {kind: sim, task: transfer_cube, episodes: 60, split: randomized, seed: 1000, height: 120, width: 160, frame_stride: 5}
+        generate: {kind: sim, task: transfer_cube, episodes: 60, split: randomized, seed: 1000, height: '${render.height}', width: '${render.width}', frame_stride: '${render.frame_stride}'}
