@@ -74,17 +74,16 @@ def checkpoint_metadata(path: Path) -> dict:
                           "the stage from its beginning") from exc
 
 
-def checkpoint_weights(path: Path, module: torch.nn.Module) -> dict[str, torch.Tensor]:
+def checkpoint_weights(path: Path, module: torch.nn.Module, checkpoint: dict | None = None) -> dict[str, torch.Tensor]:
     """The module weights of a Lightning checkpoint of `module`, read without its optimizer state.
 
     A file (one rank's full state): its `state_dict`, memory-mapped. An FSDP sharded folder: the `model.*`
     entries of its distributed checkpoint, read into a copy of `module`'s state dict (no process group
     needed). A DeepSpeed folder: `<tag>/mp_rank_00_model_states.pt`'s `module` (ZeRO 1-2 keep the whole
     weights there; ZeRO-3 keeps only placeholders, so its shards are gathered with DeepSpeed's own
-    `get_fp32_state_dict_from_zero_checkpoint`).
+    `get_fp32_state_dict_from_zero_checkpoint`). `checkpoint` is what `checkpoint_metadata(path)` read, when
+    the caller has it: the file is then not read again.
     """
-    if not path.is_dir():
-        return torch.load(path, map_location="cpu", weights_only=True, mmap=True)["state_dict"]
     if (path / "meta.pt").is_file():
         from torch.distributed.checkpoint import FileSystemReader, load
 
@@ -93,13 +92,11 @@ def checkpoint_weights(path: Path, module: torch.nn.Module) -> dict[str, torch.T
             warnings.filterwarnings("ignore", message=".*load in a single process")
             load(state, storage_reader=FileSystemReader(str(path)), no_dist=True)
         return state["model"]
-    found = sorted(path.glob("*/mp_rank_00_model_states.pt"))
-    if not found:
-        checkpoint_metadata(path)  # raises, naming the layouts it knows
-    weights = torch.load(found[0], map_location="cpu", weights_only=True, mmap=True)["module"]
-    weights = {k.removeprefix("_forward_module."): v for k, v in weights.items()}
-    expected = module.state_dict()
-    if all(k in weights and weights[k].shape == v.shape for k, v in expected.items()):
+    checkpoint = checkpoint_metadata(path) if checkpoint is None else checkpoint
+    if not path.is_dir():
+        return checkpoint["state_dict"]
+    weights = {k.removeprefix("_forward_module."): v for k, v in (checkpoint.get("module") or {}).items()}
+    if all(k in weights and weights[k].shape == v.shape for k, v in module.state_dict().items()):
         return weights
     try:  # ZeRO-3: placeholders in the model states, the weights sharded over the optimizer files
         from deepspeed.utils.zero_to_fp32 import get_fp32_state_dict_from_zero_checkpoint
@@ -107,18 +104,20 @@ def checkpoint_weights(path: Path, module: torch.nn.Module) -> dict[str, torch.T
         raise ConfigError(f"{path} is a DeepSpeed ZeRO-3 checkpoint, whose weights are sharded; reading them needs "
                           'DeepSpeed (pip install "vidar[deepspeed]"), or wait for the stage to write '
                           f"{WEIGHTS}") from exc
-    weights = get_fp32_state_dict_from_zero_checkpoint(str(path), tag=found[0].parent.name)
+    tag = next(path.glob("*/*model_states.pt")).parent.name
+    weights = get_fp32_state_dict_from_zero_checkpoint(str(path), tag=tag)
     return {k.removeprefix("_forward_module."): v for k, v in weights.items()}
 
 
-def check_checkpoint(path: Path, identity: dict[str, str]) -> int:
+def check_checkpoint(path: Path, identity: dict[str, str], checkpoint: dict | None = None) -> int:
     """The global step of a Lightning checkpoint of this stage; a checkpoint of another model is a ConfigError.
 
     Resuming a run folder with another backbone (or IDM, or their params) would otherwise fail deep in
     `load_state_dict` with a list of key names, or, for same-shaped models, load silently. Sharded
-    checkpoints (folders) are read through their metadata file; Lightning loads them itself.
+    checkpoints (folders) are read through their metadata file; Lightning loads them itself. `checkpoint`:
+    what `checkpoint_metadata(path)` read, when the caller has it.
     """
-    checkpoint = checkpoint_metadata(path)
+    checkpoint = checkpoint_metadata(path) if checkpoint is None else checkpoint
     stored = checkpoint.get(IDENTITY_KEY)
     if stored is not None and not same_model(stored, identity):
         raise ConfigError(

@@ -92,6 +92,15 @@ def get_entry(kind: str, name: str) -> Entry:
     return known[name]
 
 
+def describe(obj: Any, kind: str) -> str:
+    """How an error names a plugin object: its entry point and distribution when `builders.create_plugin` built it
+    (the `plugin_entry` it records), else its class."""
+    entry = getattr(obj, "plugin_entry", None)
+    if entry is None:
+        return f"{kind} {type(obj).__name__}"
+    return f"{kind} '{entry.name}' from distribution '{entry.distribution}'"
+
+
 def import_object(path: str) -> Any:
     """What `package.module:attribute.sub` names, imported (the module itself without `:`): the one reader of
     such paths (entry-point values, `policy.name=pkg.mod:factory`, `policy_factory`, the CLI's commands)."""

@@ -18,7 +18,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from vidar import builders
 from vidar.errors import ConfigError
-from vidar.checkpoints import LAST, WEIGHTS, check_checkpoint, checkpoint_weights, load_weights, read_run_config
+from vidar.checkpoints import (LAST, WEIGHTS, check_checkpoint, checkpoint_metadata, checkpoint_weights, load_weights,
+                               read_run_config)
 
 if TYPE_CHECKING:
     from vidar.embodiment import EmbodimentSpec
@@ -91,8 +92,9 @@ def load_into(module: torch.nn.Module, path: Path, node: DictConfig) -> None:
     if path.suffix == ".safetensors":
         load_weights(module, path, identity(node))
         return
-    step = check_checkpoint(path, identity(node))
-    module.load_state_dict(checkpoint_weights(path, module), strict=True)
+    checkpoint = checkpoint_metadata(path)  # read once: for the identity check and (files, DeepSpeed) the weights
+    step = check_checkpoint(path, identity(node), checkpoint)
+    module.load_state_dict(checkpoint_weights(path, module, checkpoint), strict=True)
     log.info("loaded %s, a stage still training (step %d)", path, step)
 
 

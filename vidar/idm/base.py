@@ -22,6 +22,7 @@ from torch import Tensor, nn
 
 from vidar.errors import ConfigError, DataError, PluginError
 from vidar.idm.normalization import ActionNormalizer
+from vidar.registry import describe
 
 #: inference precisions of `InverseDynamics.predict`
 PRECISIONS = ("32", "bf16")
@@ -60,18 +61,16 @@ class InverseDynamics(nn.Module, ABC):
         `finite`); a violation is a PluginError naming the IDM and its distribution, not a broadcast loss or
         an IndexError later."""
         output = self(frames)
-        entry = getattr(self, "plugin_entry", None)
-        who = (f"idm '{entry.name}' from distribution '{entry.distribution}'" if entry is not None
-               else f"idm {type(self).__name__}")
         if not isinstance(output, IDMOutput):
-            raise PluginError(f"{who}: forward() returned a {type(output).__name__}, not a vidar.idm.base.IDMOutput")
+            raise PluginError(f"{describe(self, 'idm')}: forward() returned a {type(output).__name__}, not a "
+                              "vidar.idm.base.IDMOutput")
         expected = (frames.shape[0], self.action_dim)
         if not isinstance(output.actions, Tensor) or tuple(output.actions.shape) != expected:
             got = tuple(output.actions.shape) if isinstance(output.actions, Tensor) else type(output.actions).__name__
-            raise PluginError(f"{who}: forward() returned actions of shape {got} for {frames.shape[0]} frames; "
-                              f"it must return [batch, action_dim] = {list(expected)}")
+            raise PluginError(f"{describe(self, 'idm')}: forward() returned actions of shape {got} for "
+                              f"{frames.shape[0]} frames; it must return [batch, action_dim] = {list(expected)}")
         if finite and not torch.isfinite(output.actions).all():
-            raise PluginError(f"{who}: forward() returned NaN or infinite actions")
+            raise PluginError(f"{describe(self, 'idm')}: forward() returned NaN or infinite actions")
         return output
 
     def loss(self, output: IDMOutput, target_actions: Tensor) -> tuple[Tensor, dict[str, Tensor]]:

@@ -25,6 +25,7 @@ from torch import Tensor
 
 from vidar.embodiment import ALOHA, EmbodimentSpec
 from vidar.errors import ConfigError, PluginError
+from vidar.registry import describe
 
 
 def best_index(scores: Tensor) -> int:
@@ -122,9 +123,7 @@ def checked_ranking(reranker: Reranker, candidates: Candidates) -> Ranking:
     """
     k = len(candidates)
     ranking = reranker.rank(candidates)
-    entry = getattr(reranker, "plugin_entry", None)
-    who = (f"reranker '{entry.name}' from distribution '{entry.distribution}'" if entry is not None
-           else f"reranker {type(reranker).__name__}")
+    who = describe(reranker, "reranker")
     if not isinstance(ranking, Ranking):
         raise PluginError(f"{who}: rank() returned a {type(ranking).__name__}, not a vidar.rerank.Ranking")
     scores = torch.as_tensor(ranking.scores)
