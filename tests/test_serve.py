@@ -80,6 +80,15 @@ def served(policy, **kwargs):
         yield url, server
 
 
+def counted(server: PolicyServer, **expected: int) -> bool:
+    """Whether the server's counters reach `expected` within TIMEOUT. A client has its reply a moment before the
+    server counts it (the count follows the send), so a test polls rather than reading the counters once."""
+    deadline = time.perf_counter() + TIMEOUT
+    while any(server.stats[k] != v for k, v in expected.items()) and time.perf_counter() < deadline:
+        time.sleep(0.02)
+    return all(server.stats[k] == v for k, v in expected.items())
+
+
 def raw_exchange(ws, payload: bytes | str):
     ws.send(payload)
     reply = ws.recv(timeout=TIMEOUT)
@@ -237,7 +246,7 @@ def test_a_failing_request_in_a_served_batch_gets_its_error_and_the_others_their
             thread.start()
         for thread in threads:
             thread.join(60)
-        assert server.stats["answered"] == 4 and server.stats["errors"] == 1
+        assert counted(server, answered=4, errors=1), server.stats
     assert EchoPolicy.batches == [1, 4]  # acted on once each: the failure re-ran nothing
     assert "policy error: ValueError: negative joints" in str(replies[3])
     assert all(np.all(replies[k] == float(k)) for k in (0, 1, 2, 4))
@@ -341,7 +350,7 @@ def test_eight_clients_times_twenty_requests_are_all_answered_none_swapped(max_b
             thread.start()
         for thread in threads:
             thread.join(120)
-        assert not failures and server.stats["answered"] == clients * requests
+        assert not failures and counted(server, answered=clients * requests), server.stats
         assert json.loads(urllib.request.urlopen(url.replace("ws", "http", 1) + "/healthz", timeout=TIMEOUT).read())[
             "status"] == "ok"
     assert sum(EchoPolicy.batches) == clients * requests
@@ -550,7 +559,7 @@ def test_a_client_over_its_byte_rate_waits_while_another_is_answered_at_once():
         quiet_s = time.perf_counter() - start
         thread.join(60)
     assert flood["wall"] >= (6 * size - 2 * 2**20) / 2e6 * 0.9 and server.stats["throttled"] >= 3
-    assert quiet_s < 0.5 and server.stats["answered"] == 7
+    assert quiet_s < 0.5 and counted(server, answered=7), server.stats
     with pytest.raises(ConfigError, match="max_mb_per_s must be a positive number"):
         PolicyServer(EchoPolicy(), reader(), max_bytes_per_s=0)
 
