@@ -80,12 +80,13 @@ def hold_first_frame(run: Path) -> str:
     import torch
     from omegaconf import OmegaConf
 
-    from vidar.commands.train import video_datamodule
     from vidar.data.sources import target_source
+    from vidar.stages.video import video_datamodule
+    from vidar.training.settings import TrainSettings
     from vidar.video.metrics import imagined_frame_error
 
     cfg = OmegaConf.load(run / "config.yaml")
-    datamodule = video_datamodule([target_source(cfg.data)], cfg)
+    datamodule = video_datamodule([target_source(cfg.data)], TrainSettings.from_config(cfg))
     datamodule.setup("fit")
     batches = [b["video"] for b in datamodule.val_dataloader()]
     clips = torch.cat(batches)

@@ -14,6 +14,7 @@ from vidar.backbones.tiny_dit import TinyDiT
 from vidar.commands.generate import generate
 from vidar.commands.train import train
 from vidar.runs import video_module
+from vidar.training.settings import TrainSettings
 from vidar.errors import ConfigError
 from vidar.video import flow
 
@@ -34,8 +35,9 @@ def test_generate_without_a_finished_run_says_what_is_missing(compose_config, tm
 
 def test_timestep_config_values_reach_the_sampled_times(compose_config, monkeypatch):
     cfg = compose_config("video.timestep_sampler=uniform", "video.timestep_shift=7.0")
-    module = video_module(cfg, TinyDiT(dim=32, depth=1, heads=2, text_dim=16, text_layers=1, patch_size=(1, 4, 4)),
-                          cfg.stage.finetune)
+    run = TrainSettings.from_config(cfg)
+    module = video_module(run.video, run.stages[-1].optim(run.backbone_optim), run.clips.fps,
+                          TinyDiT(dim=32, depth=1, heads=2, text_dim=16, text_layers=1, patch_size=(1, 4, 4)))
     seen = {}
     original = flow.sample_timesteps
 

@@ -108,11 +108,12 @@ def test_entries_of_another_backbone_or_corrupt_files_are_recomputed(tiny, tmp_p
 
 def test_auto_turns_the_cache_on_for_frozen_encoders_only(compose_config, tmp_path) -> None:
     from vidar import builders
-    from vidar.commands.train import encoding_cache
+    from vidar.stages.video import encoding_cache
+    from vidar.training.settings import TrainSettings
 
     cfg = compose_config(f"video.encoding_cache_dir={tmp_path}")
-    assert encoding_cache(cfg, builders.build_backbone(cfg.backbone)) is None  # tiny_dit trains in pixels
+    assert encoding_cache(TrainSettings.from_config(cfg), builders.build_backbone(cfg.backbone)) is None  # pixels
     cfg = compose_config("backbone=wan22", "backbone.preset=tiny", f"video.encoding_cache_dir={tmp_path}",
                          tiny=False)
-    cache = encoding_cache(cfg, Wan22Backbone(preset="tiny"))
+    cache = encoding_cache(TrainSettings.from_config(cfg), Wan22Backbone(preset="tiny"))
     assert isinstance(cache, EncodingCache) and (cache.root / "backbone.json").is_file()

@@ -247,7 +247,8 @@ def test_the_idm_table4_experiment_stops_at_the_accuracy_threshold(compose_confi
 def test_the_fewshot_experiment_fine_tunes_on_the_selected_episodes_with_and_without_pre_training(
         compose_config, tmp_path):
     from conftest import TINY
-    from vidar.commands.train import stage_sources, video_datamodule
+    from vidar.stages.video import stage_sources, video_datamodule
+    from vidar.training.settings import TrainSettings
     from vidar.data.synthetic import ensure_synthetic_dataset
 
     ensure_synthetic_dataset(tmp_path / "target", episodes=6, num_steps=40)
@@ -258,7 +259,8 @@ def test_the_fewshot_experiment_fine_tunes_on_the_selected_episodes_with_and_wit
              "trainer.max_steps=-1"]
     tiny = [o for o in TINY if not o.startswith("data.mixture")]  # the experiment brings its own mixture
     cfg = compose_config(*tiny, "experiment=fewshot", *small, tiny=False)
-    datamodule = video_datamodule(stage_sources("finetune", cfg.stage.finetune, cfg.data), cfg)
+    run = TrainSettings.from_config(cfg)
+    datamodule = video_datamodule(stage_sources(run, run.stages[-1]), run)
     datamodule.setup("fit")
     labels = [e.label for e in datamodule.train_sets[0].store.episodes + datamodule.val_set.store.episodes]
     assert [Path(label).name for label in labels] == ["episode_0000.hdf5", "episode_0001.hdf5",

@@ -18,6 +18,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from vidar import builders
 from vidar.errors import ConfigError
+from vidar.training.settings import Optim, TrainSettings, VideoSettings
 from vidar.checkpoints import (LAST, WEIGHTS, check_checkpoint, checkpoint_metadata, checkpoint_weights, load_weights,
                                read_run_config)
 
@@ -42,23 +43,17 @@ def resolve_device(name: str | torch.device | None) -> torch.device:
     return torch.device(name)
 
 
-def video_module(cfg: DictConfig, backbone, stage: DictConfig | None = None,
+def video_module(video: VideoSettings, optim: Optim, fps: float, backbone,
                  encoding_cache: EncodingCache | None = None) -> VideoDiffusionModule:
-    """The shared video LightningModule of a run: optimizer from the stage, else the backbone's optim node."""
+    """The shared video LightningModule of a run: the `video` settings, an optimizer, the clips' frame rate."""
     from vidar.video.module import VideoDiffusionModule
 
-    optim, v, stage = cfg.backbone.get("optim") or {}, cfg.video, stage or {}
-
-    def pick(key: str, default: float):
-        return stage.get(key) if stage.get(key) is not None else optim.get(key, default)
-
     return VideoDiffusionModule(
-        backbone, lr=pick("lr", 2e-5), warmup_steps=pick("warmup_steps", 200),
-        weight_decay=optim.get("weight_decay", 0.1),
-        timestep_sampler=v.timestep_sampler, timestep_shift=v.timestep_shift, logit_mean=v.logit_mean,
-        logit_std=v.logit_std, text_dropout=v.text_dropout, guidance_scale=v.guidance_scale,
-        sample_steps=v.sample_steps, sample_shift=v.sample_shift, fps=cfg.data.fps, val_samples=v.val_samples,
-        sampler=v.get("sampler", "euler"), encoding_cache=encoding_cache,
+        backbone, lr=optim.lr, warmup_steps=optim.warmup_steps, weight_decay=optim.weight_decay,
+        timestep_sampler=video.timestep_sampler, timestep_shift=video.timestep_shift, logit_mean=video.logit_mean,
+        logit_std=video.logit_std, text_dropout=video.text_dropout, guidance_scale=video.guidance_scale,
+        sample_steps=video.sample_steps, sample_shift=video.sample_shift, fps=fps, val_samples=video.val_samples,
+        sampler=video.sampler, encoding_cache=encoding_cache,
     )
 
 
@@ -105,7 +100,9 @@ def load_video(run: str | Path, stage: str | None = None, device: str | torch.de
     run = Path(str(run)).expanduser()
     cfg = read_config(run, "run", pretrained)
     weights = video_stage_weights(run, cfg, stage)
-    module = video_module(cfg, builders.build_backbone(cfg.backbone))
+    settings = TrainSettings.from_config(cfg)
+    module = video_module(settings.video, settings.backbone_optim, settings.clips.fps,
+                          builders.build_backbone(cfg.backbone))
     load_into(module, weights, cfg.backbone)
     module.to(resolve_device(device))
     if dtype is not None:

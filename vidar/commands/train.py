@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 from pathlib import Path
 from typing import Any
 
@@ -14,126 +13,17 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from vidar import builders
 from vidar.atomic import write_json
-from vidar.data.datamodule import FrameDataModule, VideoDataModule
-from vidar.data.sources import prepare_source, target_embodiment, target_source
+from vidar.checkpoints import RUN_CONFIG
+from vidar.data.sources import target_embodiment
 from vidar.embodiment import EmbodimentSpec, is_simulator
 from vidar.errors import ConfigError
-from vidar.runs import EMBODIMENT_RECORD, identity, video_module
-from vidar.checkpoints import RUN_CONFIG, load_weights
-from vidar.stages import StageResult, build_trainer, run_stage
-from vidar.training.distributed import require_strategy, shards_parameters
-from vidar.video.cache import EncodingCache, backbone_key
+from vidar.runs import EMBODIMENT_RECORD
+from vidar.stages.idm import train_idm
+from vidar.stages.video import train_video
+from vidar.training.distributed import require_strategy
+from vidar.training.settings import TrainSettings
 
 log = logging.getLogger(__name__)
-
-TARGETS = ("video", "idm", "all")
-STAGE_DATA = ("target", "mixture")
-
-
-def stage_sources(name: str, stage: DictConfig, data: DictConfig) -> list[dict[str, Any]]:
-    """The data sources a stage trains on."""
-    which = stage.get("data", "target")
-    if which not in STAGE_DATA:
-        raise ConfigError(f"stage.{name}.data={which!r} is not one of {', '.join(STAGE_DATA)}")
-    if which == "target":
-        return [target_source(data)]
-    mixture = data.get("mixture") or []
-    if not mixture:
-        raise ConfigError(
-            f"stage {name} trains on data.mixture, which is empty; list datasets in data.mixture "
-            "or leave the stage out: stage=[finetune]"
-        )
-    return [prepare_source(s, data) for s in mixture]
-
-
-def video_datamodule(sources: list[dict[str, Any]], cfg: DictConfig) -> VideoDataModule:
-    d = cfg.data
-    return VideoDataModule(
-        sources, num_frames=d.num_frames, fps=d.fps, height=d.height, width=d.width, batch_size=d.batch_size,
-        num_workers=d.num_workers, val_episodes=d.val_episodes, samples_per_episode=d.samples_per_episode,
-        seed=cfg.seed, episode_cache_mb=d.get("episode_cache_mb", 0),
-    )
-
-
-def encoding_cache(cfg: DictConfig, backbone) -> EncodingCache | None:
-    """The disk cache of latents and text embeddings that `video.encoding_cache` asks for (auto: frozen encoders)."""
-    setting = cfg.video.get("encoding_cache", "auto")
-    if setting not in ("auto", True, False):
-        raise ConfigError(f"video.encoding_cache must be auto, true or false, got {setting!r}")
-    if setting is False or (setting == "auto" and not backbone.frozen_encoders):
-        return None
-    if not backbone.frozen_encoders:
-        raise ConfigError(f"video.encoding_cache=true needs a backbone with frozen encoders; backbone="
-                          f"{cfg.backbone.name} trains its encoder, so its latents change: set video.encoding_cache=false")
-    node = builders.plain(cfg.backbone)
-    folder = cfg.video.get("encoding_cache_dir") or Path(os.environ.get("VIDAR_CACHE", "~/.cache/vidar")) / "encodings"
-    return EncodingCache(folder, backbone_key(node), identity=node)
-
-
-def train_video(cfg: DictConfig, run_dir: Path) -> list[StageResult]:
-    """Run cfg.stage in order; each stage starts from the weights the previous one left in the module."""
-    stages = cfg.get("stage") or {}
-    if not stages:
-        raise ConfigError("no training stage configured; choose some with stage=[pretrain,finetune]")
-    backbone = builders.build_backbone(cfg.backbone)
-    fresh_each_stage = shards_parameters(cfg.trainer.get("strategy"))
-    results = []
-    for name, stage in stages.items():
-        if fresh_each_stage and results:  # FSDP / ZeRO-3 left the last stage's model sharded in place
-            backbone = builders.build_backbone(cfg.backbone)
-        module = video_module(cfg, backbone, stage, encoding_cache(cfg, backbone))
-        if fresh_each_stage and results:
-            load_weights(module, results[-1].weights, identity(cfg.backbone))
-        datamodule = video_datamodule(stage_sources(name, stage, cfg.data), cfg)
-        results.append(run_stage(
-            name, module, datamodule, run_dir / "video" / name,
-            lambda folder, steps=stage.max_steps: build_trainer(
-                cfg, folder, steps, cfg.video.get("ema_decay"), model=backbone),
-            identity(cfg.backbone),
-        ))
-    return results
-
-
-def train_idm(cfg: DictConfig, run_dir: Path, spec: EmbodimentSpec | None = None) -> StageResult:
-    """Train the inverse dynamics model on the target demonstrations (and `idm.train.extra_data`, mixed in
-    proportion to size); score it on every split (idm/metrics.json).
-
-    The splits are the training episodes, the held-out target episodes (`val`) and each named source of
-    `data.idm_eval` (e.g. held-out clean, `unseen_background` and `randomized` simulator episodes).
-    `idm.train.val_train_episodes` also validates that many training episodes (`idm/train_accuracy`).
-    """
-    from vidar.idm.module import IDMModule
-
-    model = builders.build_idm(cfg.idm)
-    optim, settings = cfg.idm.get("optim") or {}, cfg.idm.get("train") or {}
-    from vidar.idm.evaluate import write_idm_summary
-
-    d = cfg.data
-    spec = spec if spec is not None else target_embodiment(d)
-    module = IDMModule(model, lr=optim.get("lr", 5e-4), warmup_steps=optim.get("warmup_steps", 6000),
-                       weight_decay=optim.get("weight_decay", 1e-2), gripper_indices=spec.gripper_indices,
-                       tolerances=spec.tolerances.tolist())
-    extra = [prepare_source(source, d) for source in settings.get("extra_data") or []]
-    datamodule = FrameDataModule(
-        [target_source(d), *extra], height=d.height, width=d.width, batch_size=settings.get("batch_size", 32),
-        num_workers=d.num_workers, val_episodes=d.val_episodes, stride=settings.get("stride", 1), seed=cfg.seed,
-        embodiment=spec, augment=builders.plain(settings.get("augment")),
-        eval_sources={name: prepare_source(source, d) for name, source in (d.get("idm_eval") or {}).items()},
-        episode_cache_mb=d.get("episode_cache_mb", 0), val_train_episodes=settings.get("val_train_episodes", 0),
-    )
-    result = run_stage(
-        "idm", module, datamodule, run_dir / "idm",
-        lambda folder: build_trainer(cfg, folder, settings.get("max_steps", 1000), model=model),
-        identity(cfg.idm),
-    )
-    if rank_zero_only.rank == 0:
-        if shards_parameters(cfg.trainer.get("strategy")):  # the trained copy is left sharded: read the weights
-            model = builders.build_idm(cfg.idm)
-            load_weights(IDMModule(model), result.weights, identity(cfg.idm))
-        write_idm_summary(model, datamodule.split_datasets(), spec, result.folder / "metrics.json",
-                          identity(cfg.idm), batch_size=datamodule.batch_size)
-    return result
-
 
 def evaluations(run_dir: Path) -> list[dict[str, Any]]:
     """The latest simulator evaluation of each stage of a run (the callback's eval/step_*/results.json)."""
@@ -202,51 +92,54 @@ def require_simulator() -> None:
     check_rendering()
 
 
-def preflight(cfg: DictConfig) -> None:
+def preflight(run: TrainSettings) -> None:
     """Check what every stage of the run needs before the first starts, so a run that cannot finish stops in
     seconds with the error it would reach later: the backbone's weights folder and its parts (without loading
     them), and each pre-training source's folder (or how to make it). The simulator is tried once the config
     fits the embodiment (`needs_simulator`)."""
-    if cfg.target not in ("video", "all"):
+    if run.target not in ("video", "all"):
         return
     from vidar import registry
 
-    factory = registry.load("backbone", cfg.backbone.name)
+    factory = registry.load("backbone", run.backbone.name)
     check = getattr(factory, "preflight", None)
     if callable(check):
-        check(**(builders.plain(cfg.backbone.get("params")) or {}))
-    for name, stage in (cfg.get("stage") or {}).items():
-        if stage.get("data", "target") != "mixture":
+        check(**(builders.plain(run.backbone.get("params")) or {}))
+    for stage in run.stages:
+        if stage.data != "mixture":
             continue
-        for source in cfg.data.get("mixture") or []:
+        for source in run.data.get("mixture") or []:
             root = Path(str(source.root)).expanduser()
             if not source.get("generate") and not root.is_dir():
-                raise ConfigError(f"stage {name} trains on data.mixture, whose source {root} does not exist and has "
-                                  "no `generate`; download it there, fix its root, or leave the stage out")
+                raise ConfigError(f"stage {stage.name} trains on data.mixture, whose source {root} does not exist and "
+                                  "has no `generate`; download it there, fix its root, or leave the stage out")
 
 
 def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
-    """Train what `cfg.target` names, in `run_dir`; returns (and writes) a summary."""
-    if cfg.target not in TARGETS:
-        raise ConfigError(f"target={cfg.target!r} is not one of {', '.join(TARGETS)}")
+    """Train what `cfg.target` names, in `run_dir`; returns (and writes) a summary.
+
+    The config is checked and typed (`TrainSettings`) before anything is collected; once it fits the target
+    embodiment (`for_embodiment`), its settings are what the stages receive.
+    """
     require_strategy(cfg.trainer.get("strategy"))
+    preflight(TrainSettings.from_config(cfg))  # before any data is collected or any stage trains
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     run_dir.mkdir(parents=True, exist_ok=True)
-    preflight(cfg)  # before any data is collected or any stage trains
     spec = target_embodiment(cfg.data)  # collects the target's episodes first when they are missing
     for_embodiment(cfg, spec)
+    run = TrainSettings.from_config(cfg)
     if needs_simulator(cfg):  # once the config fits the embodiment: a robot the simulator does not run needs none
         require_simulator()
     if rank_zero_only.rank == 0:  # written first, so a run still training can be generated from and evaluated
         OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=False)
         write_json(run_dir / EMBODIMENT_RECORD, spec.to_dict())
-    summary: dict[str, Any] = {"target": cfg.target, "run_dir": str(run_dir)}
-    if cfg.target in ("idm", "all"):  # first: the video stages' simulator evaluation decodes with this IDM
-        r = train_idm(cfg, run_dir, spec)
+    summary: dict[str, Any] = {"target": run.target, "run_dir": str(run_dir)}
+    if run.target in ("idm", "all"):  # first: the video stages' simulator evaluation decodes with this IDM
+        r = train_idm(run, run_dir, spec)
         summary["idm"] = r.__dict__ | {"folder": str(r.folder), "weights": str(r.weights)}
-    if cfg.target in ("video", "all"):
+    if run.target in ("video", "all"):
         summary["video"] = [r.__dict__ | {"folder": str(r.folder), "weights": str(r.weights)}
-                            for r in train_video(cfg, run_dir)]
+                            for r in train_video(run, run_dir)]
     if rank_zero_only.rank == 0:  # one writer under DDP
         summary["evaluations"] = evaluations(run_dir)
         write_json(run_dir / "train_summary.json", summary)

@@ -14,7 +14,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from vidar.errors import ConfigError
-from vidar.nodes import plain
+from vidar.typed import as_mapping, typed, typed_value
 from vidar.paths import config_dir
 
 MODES = ("open_loop", "receding_horizon")
@@ -51,49 +51,22 @@ class VidarSettings:
     @classmethod
     def from_node(cls, node: DictConfig | dict[str, Any] | None) -> VidarSettings:
         """The settings a policy node gives, completed from the shipped defaults and checked."""
-        given = plain(node) if OmegaConf.is_config(node) else dict(node or {})
+        given = as_mapping(node)
         defaults = OmegaConf.to_container(OmegaConf.load(config_dir().joinpath(*SHIPPED)), resolve=False)
-        known = {f.name: f for f in fields(cls)}
-        unknown = sorted(set(given) - set(known))
+        unknown = sorted(set(given) - {f.name for f in fields(cls)})
         if unknown:
-            raise ConfigError(f"policy=vidar has no key(s) {', '.join(unknown)}; its keys are: {', '.join(known)} "
-                              "(conf/policy/vidar.yaml)")
+            raise ConfigError(f"policy=vidar has no key(s) {', '.join(unknown)}; its keys are: "
+                              f"{', '.join(f.name for f in fields(cls))} (conf/policy/vidar.yaml)")
         values = {**defaults, **given}
         if "reranker" not in given:  # the shipped default is the command's `reranker` group: ${reranker}
-            if _typed("candidates", values.get("candidates"), "int") != 1:
+            if typed_value("policy.candidates", values.get("candidates"), "int") != 1:
                 raise ConfigError("policy=vidar with K > 1 candidates needs policy.reranker (a node with `name`, e.g. "
                                   "{name: heuristic}; the commands set it from their reranker= group), or candidates=1")
             values["reranker"] = None  # K = 1: nothing to rank
-        return cls(**{name: _typed(name, values.get(name), spec.type) for name, spec in known.items()})
+        return typed(cls, values, "policy")
 
     def check_mode(self) -> None:
         """A mode vidar knows (the policy checks its numbers itself)."""
         if self.mode not in MODES:
             raise ConfigError(f"policy.mode must be one of {', '.join(MODES)}, got {self.mode!r}")
 
-
-def _typed(name: str, value: Any, annotation: str) -> Any:
-    """`value` as the field's type (`int`, `float | None`, ...); a value of another kind is a ConfigError."""
-    kinds = [k.strip() for k in str(annotation).split("|")]
-    if value is None:
-        if "None" in kinds:
-            return None
-        raise ConfigError(f"policy.{name} must be set (a {kinds[0]}), got null")
-    kind = kinds[0]
-    if kind.startswith("dict"):
-        if isinstance(value, dict):
-            return value
-        raise ConfigError(f"policy.{name} must be a mapping (e.g. {{name: heuristic}}), got {value!r}")
-    if kind == "str":
-        if isinstance(value, (str, int, float)) and not isinstance(value, bool):
-            return str(value)
-    elif kind == "int":
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-        if isinstance(value, float) and value.is_integer():
-            return int(value)
-    elif kind == "float":
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
-    raise ConfigError(f"policy.{name} must be {'a' if kind != 'int' else 'an'} {kind}"
-                      f"{' or null' if 'None' in kinds else ''}, got {value!r}")

@@ -4,15 +4,16 @@ A stage folder holds `checkpoints/last.ckpt` while it runs and `weights.safetens
 Running the same command again in the same run folder skips finished stages and resumes the
 unfinished one from its last checkpoint, at the same global step. `build_trainer` makes a stage's
 Lightning Trainer (its logger, callbacks and strategy); the files themselves are `vidar.checkpoints`'.
+A stage (`Stage`: the video stages of `vidar.stages.video`, the IDM's of `vidar.stages.idm`) builds its own
+module, data and trainer from the run's typed settings (`vidar.training.settings`).
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import lightning as L
 import torch
@@ -37,6 +38,27 @@ class StageResult:
     resumed_from_step: int | None
     global_step: int
     skipped: bool
+
+
+class Stage(Protocol):
+    """One training stage: what it trains, on what data, with which trainer."""
+
+    name: str
+
+    @property
+    def identity(self) -> dict[str, str]:
+        """What model its weights belong to (`runs.identity` of its plugin node)."""
+
+    @property
+    def module(self) -> L.LightningModule:
+        """The LightningModule it trains (built once)."""
+
+    @property
+    def datamodule(self) -> L.LightningDataModule:
+        """Its data (built once)."""
+
+    def trainer(self, folder: Path) -> L.Trainer:
+        """A Lightning Trainer writing under `folder`."""
 
 
 class StampIdentity(L.Callback):
@@ -73,20 +95,20 @@ def full_state_dict(trainer: L.Trainer) -> dict[str, torch.Tensor] | None:
     return None
 
 
-def build_logger(cfg: DictConfig, save_dir: Path):
+def build_logger(runner: DictConfig, save_dir: Path):
     """The configured Lightning logger (csv by default), writing under `save_dir`."""
-    if cfg.get("logger") is None:
+    if runner.get("logger") is None:
         return False
     try:
-        return instantiate(cfg.logger, save_dir=str(save_dir))
+        return instantiate(runner.logger, save_dir=str(save_dir))
     except Exception as exc:  # a missing optional dependency keeps its install hint
-        raise ConfigError(f"cannot create logger {cfg.logger.get('_target_')}: {exc}") from exc
+        raise ConfigError(f"cannot create logger {runner.logger.get('_target_')}: {exc}") from exc
 
 
-def build_callbacks(cfg: DictConfig, checkpoint_dir: Path, ema_decay: float | None = None) -> list[L.Callback]:
+def build_callbacks(runner: DictConfig, checkpoint_dir: Path, ema_decay: float | None = None) -> list[L.Callback]:
     """The configured callbacks; the checkpoint callback writes into `checkpoint_dir`."""
     callbacks = []
-    for name, node in (cfg.get("callbacks") or {}).items():
+    for name, node in (runner.get("callbacks") or {}).items():
         if node is None:
             continue
         extra = {"dirpath": str(checkpoint_dir)} if name == "checkpoint" else {}
@@ -99,18 +121,19 @@ def build_callbacks(cfg: DictConfig, checkpoint_dir: Path, ema_decay: float | No
 
 
 def build_trainer(
-    cfg: DictConfig, stage_dir: Path, max_steps: int, ema_decay: float | None = None, model: Any = None
+    runner: DictConfig, stage_dir: Path, max_steps: int, ema_decay: float | None = None, model: Any = None
 ) -> L.Trainer:
     """A Lightning Trainer for one stage: logs, checkpoints and samples under `stage_dir`.
 
-    A `trainer.strategy` node (trainer=ddp|fsdp|deepspeed) is built by `vidar.training.distributed`;
+    `runner` holds the Lightning nodes `trainer`, `callbacks` and `logger` (`TrainSettings.runner`, or a
+    composed config). A `trainer.strategy` node (trainer=ddp|fsdp|deepspeed) is built by `vidar.training.distributed`;
     `model` is what FSDP wraps block by block (the backbone or the IDM).
     """
-    node = plain(cfg.trainer)
+    node = plain(runner.trainer)
     overrides: dict[str, Any] = {"default_root_dir": str(stage_dir)}
     if int(node.get("max_steps", -1)) < 0:
         overrides["max_steps"] = int(max_steps)
-    callbacks = build_callbacks(cfg, stage_dir / "checkpoints", ema_decay)
+    callbacks = build_callbacks(runner, stage_dir / "checkpoints", ema_decay)
     if isinstance(node.get("strategy"), dict):
         wait_s = sum(float(getattr(callback, "wait_budget_s", 0.0)) for callback in callbacks)
         overrides["strategy"] = build_strategy(node.pop("strategy"), model, extra_wait_s=wait_s)
@@ -118,7 +141,7 @@ def build_trainer(
         from vidar.callbacks.progress import StepProgressBar  # here: vidar.callbacks loads the simulator
 
         callbacks.append(StepProgressBar())
-    return instantiate(node, logger=build_logger(cfg, stage_dir), callbacks=callbacks, **overrides)
+    return instantiate(node, logger=build_logger(runner, stage_dir), callbacks=callbacks, **overrides)
 
 
 def validated_at_end(trainer: L.Trainer) -> bool:
@@ -127,15 +150,9 @@ def validated_at_end(trainer: L.Trainer) -> bool:
     return isinstance(interval, int) and trainer.global_step % interval == 0
 
 
-def run_stage(
-    name: str,
-    module: L.LightningModule,
-    datamodule: L.LightningDataModule,
-    folder: Path,
-    make_trainer: Callable[[Path], L.Trainer],
-    identity: dict[str, str],
-) -> StageResult:
+def run_stage(stage: Stage, folder: Path) -> StageResult:
     """Train one stage in `folder` (skip when done, resume when interrupted) and leave its weights."""
+    name, module, identity = stage.name, stage.module, stage.identity
     folder.mkdir(parents=True, exist_ok=True)
     weights = folder / WEIGHTS
     if weights.exists():
@@ -148,8 +165,9 @@ def run_stage(
         log.info("stage %s: resuming from %s at step %d", name, last, resume_step)
     else:
         log.info("stage %s: starting in %s", name, folder)
-    trainer = make_trainer(folder)
+    trainer = stage.trainer(folder)
     trainer.callbacks.append(StampIdentity(identity))
+    datamodule = stage.datamodule
     trainer.fit(module, datamodule=datamodule, ckpt_path=str(last) if last.exists() else None)
     if trainer.interrupted:
         raise KeyboardInterrupt(f"stage {name} was interrupted; rerun the same command to resume from {last}")

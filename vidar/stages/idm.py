@@ -1,0 +1,83 @@
+"""The inverse dynamics model's stage: trained on the target demonstrations (and `idm.train.extra_data`), then
+scored on every split (idm/metrics.json)."""
+
+from __future__ import annotations
+
+from functools import cached_property
+from pathlib import Path
+
+import lightning as L
+from lightning.pytorch.utilities import rank_zero_only
+
+from vidar import builders
+from vidar.checkpoints import load_weights
+from vidar.data.datamodule import FrameDataModule
+from vidar.data.sources import prepare_source, target_source
+from vidar.embodiment import EmbodimentSpec
+from vidar.runs import identity
+from vidar.stages import StageResult, build_trainer, run_stage
+from vidar.training.distributed import shards_parameters
+from vidar.training.settings import TrainSettings
+
+
+class IDMTraining:
+    """The IDM stage of a run, for the target embodiment `spec`."""
+
+    name = "idm"
+
+    def __init__(self, run: TrainSettings, spec: EmbodimentSpec) -> None:
+        self.run, self.spec = run, spec
+
+    @property
+    def identity(self) -> dict[str, str]:
+        return identity(self.run.idm)
+
+    @cached_property
+    def model(self):
+        return builders.build_idm(self.run.idm)
+
+    @cached_property
+    def module(self) -> L.LightningModule:
+        from vidar.idm.module import IDMModule
+
+        optim = self.run.idm_optim
+        return IDMModule(self.model, lr=optim.lr, warmup_steps=optim.warmup_steps, weight_decay=optim.weight_decay,
+                         gripper_indices=self.spec.gripper_indices, tolerances=self.spec.tolerances.tolist())
+
+    @cached_property
+    def datamodule(self) -> FrameDataModule:
+        run, train, d = self.run, self.run.idm_train, self.run.data
+        extra = [prepare_source(source, d) for source in train.extra_data]
+        return FrameDataModule(
+            [target_source(d), *extra], height=run.clips.height, width=run.clips.width, batch_size=train.batch_size,
+            num_workers=run.clips.num_workers, val_episodes=run.clips.val_episodes, stride=train.stride,
+            seed=run.seed, embodiment=self.spec, augment=train.augment,
+            eval_sources={name: prepare_source(source, d) for name, source in (d.get("idm_eval") or {}).items()},
+            episode_cache_mb=run.clips.episode_cache_mb, val_train_episodes=train.val_train_episodes,
+        )
+
+    def trainer(self, folder: Path) -> L.Trainer:
+        return build_trainer(self.run.runner, folder, self.run.idm_train.max_steps, model=self.model)
+
+
+def train_idm(run: TrainSettings, run_dir: Path, spec: EmbodimentSpec) -> StageResult:
+    """Train the inverse dynamics model on the target demonstrations (and `idm.train.extra_data`, mixed in
+    proportion to size); score it on every split (idm/metrics.json).
+
+    The splits are the training episodes, the held-out target episodes (`val`) and each named source of
+    `data.idm_eval` (e.g. held-out clean, `unseen_background` and `randomized` simulator episodes).
+    `idm.train.val_train_episodes` also validates that many training episodes (`idm/train_accuracy`).
+    """
+    from vidar.idm.evaluate import write_idm_summary
+    from vidar.idm.module import IDMModule
+
+    training = IDMTraining(run, spec)
+    result = run_stage(training, run_dir / "idm")
+    if rank_zero_only.rank == 0:
+        model = training.model
+        if shards_parameters(run.runner.trainer.get("strategy")):  # the trained copy is left sharded: read the weights
+            model = builders.build_idm(run.idm)
+            load_weights(IDMModule(model), result.weights, training.identity)
+        write_idm_summary(model, training.datamodule.split_datasets(), spec, result.folder / "metrics.json",
+                          training.identity, batch_size=training.datamodule.batch_size)
+    return result

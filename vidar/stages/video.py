@@ -1,0 +1,99 @@
+"""The video model's stages (`stage=[pretrain,finetune]`): each builds its module, data and trainer from the
+run's typed settings, and starts from the weights the previous stage left in the shared backbone."""
+
+from __future__ import annotations
+
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+
+from vidar import builders
+from vidar.backbones.base import Backbone
+from vidar.checkpoints import load_weights
+from vidar.data.datamodule import VideoDataModule
+from vidar.data.sources import prepare_source, target_source
+from vidar.errors import ConfigError
+from vidar.runs import identity, video_module
+from vidar.stages import StageResult, build_trainer, run_stage
+from vidar.training.distributed import shards_parameters
+from vidar.training.settings import TrainSettings, VideoStage
+from vidar.video.cache import EncodingCache, backbone_key
+
+
+def stage_sources(run: TrainSettings, stage: VideoStage) -> list[dict[str, Any]]:
+    """The data sources a stage trains on: the target demonstrations, or the pre-training mixture."""
+    if stage.data == "target":
+        return [target_source(run.data)]
+    mixture = run.data.get("mixture") or []
+    if not mixture:
+        raise ConfigError(
+            f"stage {stage.name} trains on data.mixture, which is empty; list datasets in data.mixture "
+            "or leave the stage out: stage=[finetune]"
+        )
+    return [prepare_source(s, run.data) for s in mixture]
+
+
+def video_datamodule(sources: list[dict[str, Any]], run: TrainSettings) -> VideoDataModule:
+    """Clips of `sources`, cut and batched as `run.clips` says."""
+    c = run.clips
+    return VideoDataModule(
+        sources, num_frames=c.num_frames, fps=c.fps, height=c.height, width=c.width, batch_size=c.batch_size,
+        num_workers=c.num_workers, val_episodes=c.val_episodes, samples_per_episode=c.samples_per_episode,
+        seed=run.seed, episode_cache_mb=c.episode_cache_mb,
+    )
+
+
+def encoding_cache(run: TrainSettings, backbone: Backbone) -> EncodingCache | None:
+    """The disk cache of latents and text embeddings that `video.encoding_cache` asks for (auto: frozen encoders)."""
+    setting = run.video.encoding_cache
+    if setting is False or (setting == "auto" and not backbone.frozen_encoders):
+        return None
+    if not backbone.frozen_encoders:
+        raise ConfigError(f"video.encoding_cache=true needs a backbone with frozen encoders; backbone="
+                          f"{run.backbone.name} trains its encoder, so its latents change: set video.encoding_cache=false")
+    node = builders.plain(run.backbone)
+    return EncodingCache(Path(run.video.encoding_cache_dir).expanduser(), backbone_key(node), identity=node)
+
+
+class VideoTraining:
+    """One video stage of a run, on `backbone` (shared by the stages, so each starts where the last ended)."""
+
+    def __init__(self, run: TrainSettings, stage: VideoStage, backbone: Backbone) -> None:
+        self.run, self.stage, self.backbone = run, stage, backbone
+        self.name = stage.name
+
+    @property
+    def identity(self) -> dict[str, str]:
+        return identity(self.run.backbone)
+
+    @cached_property
+    def module(self) -> L.LightningModule:
+        return video_module(self.run.video, self.stage.optim(self.run.backbone_optim), self.run.clips.fps,
+                            self.backbone, encoding_cache(self.run, self.backbone))
+
+    @cached_property
+    def datamodule(self) -> VideoDataModule:
+        return video_datamodule(stage_sources(self.run, self.stage), self.run)
+
+    def trainer(self, folder: Path) -> L.Trainer:
+        return build_trainer(self.run.runner, folder, self.stage.max_steps, self.run.video.ema_decay,
+                             model=self.backbone)
+
+
+def train_video(run: TrainSettings, run_dir: Path) -> list[StageResult]:
+    """Run the run's stages in order; each starts from the weights the previous one left in the module."""
+    if not run.stages:
+        raise ConfigError("no training stage configured; choose some with stage=[pretrain,finetune]")
+    backbone = builders.build_backbone(run.backbone)
+    fresh_each_stage = shards_parameters(run.runner.trainer.get("strategy"))
+    results: list[StageResult] = []
+    for stage in run.stages:
+        if fresh_each_stage and results:  # FSDP / ZeRO-3 left the last stage's model sharded in place
+            backbone = builders.build_backbone(run.backbone)
+        training = VideoTraining(run, stage, backbone)
+        if fresh_each_stage and results:
+            load_weights(training.module, results[-1].weights, training.identity)
+        results.append(run_stage(training, run_dir / "video" / stage.name))
+    return results

@@ -1,0 +1,143 @@
+"""What `train` reads from its config, typed and checked once at the command (`TrainSettings.from_config`).
+
+vidar's own keys become frozen dataclasses here (`video`, each `stage`, the clip and loader keys of `data`,
+`backbone.optim`, `idm.optim`, `idm.train`): a typo or a value of the wrong kind stops the run before anything
+is collected or trained, naming the key. The plugin nodes (`backbone`, `idm`), the data sources (`data`) and
+the Lightning nodes (`trainer`, `callbacks`, `logger`) travel as config nodes: their builders check them
+(a plugin's parameters against its signature, the sources when they are opened, Hydra's `_target_`s when
+they are instantiated). The defaults live in the YAML files only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+from vidar.errors import ConfigError
+from vidar.nodes import plain
+from vidar.typed import as_mapping, typed, typed_value
+
+TARGETS = ("video", "idm", "all")
+STAGE_DATA = ("target", "mixture")
+
+
+@dataclass(frozen=True)
+class Optim:
+    """AdamW with a linear warm-up (a backbone's or the IDM's `optim` node)."""
+
+    lr: float
+    warmup_steps: int
+    weight_decay: float
+
+
+@dataclass(frozen=True)
+class VideoSettings:
+    """The shared rectified-flow module's keys (`video` in conf/train.yaml, whose comments say what each does)."""
+
+    timestep_sampler: str = field(metadata={"choices": ("uniform", "logit_normal")})
+    timestep_shift: float
+    logit_mean: float
+    logit_std: float
+    text_dropout: float
+    guidance_scale: float
+    sample_steps: int
+    sampler: str = field(metadata={"choices": ("euler", "unipc")})
+    sample_shift: float
+    val_samples: int
+    ema_decay: float | None
+    encoding_cache: Any = field(metadata={"choices": ("auto", True, False)})
+    encoding_cache_dir: str
+
+
+@dataclass(frozen=True)
+class ClipData:
+    """How clips and frames are cut from the data and batched (the loader keys of the `data` node)."""
+
+    num_frames: int
+    fps: int | float
+    height: int
+    width: int
+    batch_size: int
+    num_workers: int
+    val_episodes: int
+    samples_per_episode: int
+    episode_cache_mb: int | float
+
+
+@dataclass(frozen=True)
+class VideoStage:
+    """One video training stage (conf/stage/*.yaml): its data, its steps, its optimizer overrides."""
+
+    name: str
+    data: str = field(metadata={"choices": STAGE_DATA})
+    max_steps: int
+    lr: float | None
+    warmup_steps: int | None
+
+    def optim(self, backbone: Optim) -> Optim:
+        """The stage's optimizer: its own lr and warm-up where set, else the backbone's."""
+        return Optim(lr=self.lr if self.lr is not None else backbone.lr,
+                     warmup_steps=self.warmup_steps if self.warmup_steps is not None else backbone.warmup_steps,
+                     weight_decay=backbone.weight_decay)
+
+
+@dataclass(frozen=True)
+class IDMTrainSettings:
+    """How the inverse dynamics model trains (`idm.train`)."""
+
+    max_steps: int
+    batch_size: int
+    stride: int
+    val_train_episodes: int
+    extra_data: list[Any]
+    augment: dict[str, Any] | None
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """Everything `train` needs, resolved once from its config."""
+
+    target: str
+    seed: int
+    video: VideoSettings
+    clips: ClipData
+    stages: tuple[VideoStage, ...]
+    backbone_optim: Optim
+    idm_optim: Optim
+    idm_train: IDMTrainSettings
+    backbone: DictConfig
+    idm: DictConfig
+    data: DictConfig
+    runner: DictConfig
+    """The Lightning nodes `trainer`, `callbacks` and `logger`, resolved (what `stages.build_trainer` reads)."""
+
+    @classmethod
+    def from_config(cls, cfg: DictConfig) -> TrainSettings:
+        """The settings of a composed `train` config; a ConfigError names the first key that does not fit."""
+        target = cfg.get("target")
+        if target not in TARGETS:
+            raise ConfigError(f"target={target!r} is not one of {', '.join(TARGETS)}")
+        stages = tuple(typed(VideoStage, {"name": name, **as_mapping(node)}, f"stage.{name}")
+                       for name, node in (as_mapping(cfg.get("stage"))).items())
+        return cls(
+            target=target,
+            seed=typed_seed(cfg.get("seed")),
+            video=typed(VideoSettings, as_mapping(cfg.video), "video"),
+            clips=typed(ClipData, as_mapping(cfg.data), "data", others=True),
+            stages=stages,
+            backbone_optim=typed(Optim, as_mapping(cfg.backbone.get("optim")), "backbone.optim"),
+            idm_optim=typed(Optim, as_mapping(cfg.idm.get("optim")), "idm.optim"),
+            idm_train=typed(IDMTrainSettings, as_mapping(cfg.idm.get("train")), "idm.train"),
+            backbone=cfg.backbone, idm=cfg.idm, data=cfg.data,
+            runner=OmegaConf.create({key: plain(cfg.get(key)) for key in ("trainer", "callbacks", "logger")}),
+        )
+
+
+def typed_seed(value: Any) -> int:
+    """The run's seed: a non-negative int."""
+    seed = typed_value("seed", value, "int")
+    if seed < 0:
+        raise ConfigError(f"seed must be a non-negative int, got {seed}")
+    return seed
