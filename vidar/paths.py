@@ -13,3 +13,10 @@ def config_dir() -> Path:
         if (candidate / "train.yaml").is_file():
             return candidate
     raise FileNotFoundError(f"vidar's configs are missing: neither {PACKAGE / 'conf'} nor {PACKAGE.parent / 'conf'} exists")
+
+
+def shipped_config(*parts: str):
+    """One of vidar's shipped YAML files (e.g. `shipped_config("render", "sim.yaml")`), unresolved."""
+    from omegaconf import OmegaConf
+
+    return OmegaConf.load(config_dir().joinpath(*parts))

@@ -17,6 +17,7 @@ from typing import Any
 import lightning as L
 import torch
 
+from vidar import rendering
 from vidar import registry
 from vidar.errors import ConfigError
 from vidar.policies.base import Policy
@@ -38,7 +39,7 @@ class IDMReplayFactory:
     """
 
     def __init__(self, height: int, width: int, frame_stride: int = 1, chunk: int | None = 100,
-                 camera_height: int = 120, camera_width: int = 160, embodiment: str = "aloha") -> None:
+                 camera_height: int = rendering.HEIGHT, camera_width: int = rendering.WIDTH, embodiment: str = "aloha") -> None:
         self.kwargs = dict(height=height, width=width, frame_stride=frame_stride, chunk=chunk,
                            camera_height=camera_height, camera_width=camera_width, embodiment=embodiment)
 
@@ -60,7 +61,7 @@ class RunPolicyFactory(IDMReplayFactory):
     """
 
     def __init__(self, data: Any, policy: Any, idm_run: str | None = None, frame_stride: int = 1,
-                 chunk: int | None = 100, camera_height: int = 120, camera_width: int = 160) -> None:
+                 chunk: int | None = 100, camera_height: int = rendering.HEIGHT, camera_width: int = rendering.WIDTH) -> None:
         super().__init__(height=data.height, width=data.width, frame_stride=frame_stride, chunk=chunk,
                          camera_height=camera_height, camera_width=camera_width,
                          embodiment=simulator_default(data.get("embodiment")))
@@ -122,8 +123,8 @@ class AlohaEvalCallback(L.Callback):
         split: str = "clean",
         episodes: int = 2,
         seed: int = EVAL_SEED,
-        camera_height: int = 120,
-        camera_width: int = 160,
+        camera_height: int = rendering.HEIGHT,
+        camera_width: int = rendering.WIDTH,
         max_steps: int = 400,
         video_episodes: int = 1,
         video_stride: int = 2,

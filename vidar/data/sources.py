@@ -13,7 +13,7 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from vidar import registry
+from vidar import registry, rendering
 from vidar.errors import ConfigError
 from vidar.nodes import plain
 
@@ -121,10 +121,6 @@ def target_embodiment(data: DictConfig, episodes: list[Any] | None = None) -> An
     return next(iter(specs.values()))[1]
 
 
-DEFAULT_CAMERA = (120, 160)
-"""The simulator's default per-camera size (`collect`, `data=sim`)."""
-
-
 def camera_size(data: DictConfig) -> tuple[int, int]:
     """(height, width) of the cameras in a run's target episodes: what a policy renders to match training.
 
@@ -144,5 +140,5 @@ def camera_size(data: DictConfig) -> tuple[int, int]:
         return int(generate["height"]), int(generate["width"])
     log.warning("cannot tell the camera size of the episodes in %s; rendering at the simulator's default %dx%d "
                 "(set the policy's camera_height / camera_width to the size the training episodes were recorded at)",
-                root, *DEFAULT_CAMERA)
-    return DEFAULT_CAMERA
+                root, rendering.HEIGHT, rendering.WIDTH)
+    return rendering.HEIGHT, rendering.WIDTH

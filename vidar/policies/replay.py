@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from omegaconf import DictConfig
 
+from vidar import rendering
 from vidar.embodiment import EmbodimentSpec, get_embodiment
 from vidar.errors import ConfigError
 from vidar.policies.base import ChunkedPlan, Policy
@@ -38,8 +39,8 @@ class ReplayPolicy:
         width: int,
         frame_stride: int = 1,
         chunk: int | None = 100,
-        camera_height: int = 120,
-        camera_width: int = 160,
+        camera_height: int = rendering.HEIGHT,
+        camera_width: int = rendering.WIDTH,
         embodiment: str | EmbodimentSpec = "aloha",
         batch_size: int = 64,
         precision: str = "32",

@@ -19,6 +19,7 @@ from typing import Any
 import h5py
 from tqdm.auto import tqdm
 
+from vidar import rendering
 from vidar.atomic import atomic_path, write_json
 from vidar.errors import ConfigError, DataError
 
@@ -59,9 +60,9 @@ def collect_episodes(
     episodes: int = 50,
     split: str = "clean",
     seed: int = 0,
-    height: int = 120,
-    width: int = 160,
-    frame_stride: int = 5,
+    height: int = rendering.HEIGHT,
+    width: int = rendering.WIDTH,
+    frame_stride: int = rendering.FRAME_STRIDE,
     instruction: str | None = None,
     max_attempts: int = 10,
     progress: bool = True,

@@ -24,6 +24,7 @@ from gym_aloha.tasks import sim as gym_sim
 from gym_aloha.tasks import sim_end_effector as gym_ee
 from gym_aloha.utils import sample_box_pose, sample_insertion_pose
 
+from vidar import rendering
 from vidar.embodiment import ALOHA
 from vidar.errors import ConfigError, DataError
 from vidar.protocol import CONTROL_HZ, Observation
@@ -138,7 +139,7 @@ class _RewardTracking:
 class AlohaSim(_RewardTracking):
     """A gym-aloha task with seeded object poses and scenes; renders only on request."""
 
-    def __init__(self, task: str, split: str = "clean", height: int = 120, width: int = 160,
+    def __init__(self, task: str, split: str = "clean", height: int = rendering.HEIGHT, width: int = rendering.WIDTH,
                  cameras: Sequence[str] = CAMERAS, max_steps: int = 400) -> None:
         self._task_name = check_task(task)
         self.split = check_split(split)

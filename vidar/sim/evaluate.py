@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from vidar import rendering
 from vidar.atomic import write_json
 from vidar.embodiment import ALOHA, is_simulator
 from vidar.errors import ConfigError, VidarError
@@ -46,8 +47,8 @@ def evaluate_policy(
     episodes: int = 10,
     seed: int = EVAL_SEED,
     out_dir: str | Path | None = None,
-    camera_height: int = 120,
-    camera_width: int = 160,
+    camera_height: int = rendering.HEIGHT,
+    camera_width: int = rendering.WIDTH,
     max_steps: int = 400,
     video_episodes: int = 2,
     video_stride: int = 2,

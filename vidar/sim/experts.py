@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from vidar import rendering
 from vidar.data.episode import Episode
 from vidar.errors import ConfigError
 from vidar.sim.env import CAMERAS, FPS, GRIPPER_INDICES, TASKS, AlohaSim, EndEffectorSim, check_task
@@ -299,7 +300,7 @@ def replay(task: str, seed: int, trajectory: np.ndarray, split: str = "clean") -
     return sim
 
 
-def record_expert_episode(task: str, seed: int, split: str = "clean", height: int = 120, width: int = 160,
+def record_expert_episode(task: str, seed: int, split: str = "clean", height: int = rendering.HEIGHT, width: int = rendering.WIDTH,
                           frame_stride: int = 1, instruction: str | None = None) -> tuple[Episode, bool]:
     """Pass two: replay the expert in the joint task, keeping every `frame_stride`-th step; (episode, success)."""
     if frame_stride < 1:

@@ -15,7 +15,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from vidar.errors import ConfigError
 from vidar.typed import as_mapping, typed, typed_value
-from vidar.paths import config_dir
+from vidar.paths import shipped_config
 
 MODES = ("open_loop", "receding_horizon")
 """open_loop: each imagined clip executed whole; receding_horizon: `replan_every` frames, then plan again."""
@@ -52,7 +52,7 @@ class VidarSettings:
     def from_node(cls, node: DictConfig | dict[str, Any] | None) -> VidarSettings:
         """The settings a policy node gives, completed from the shipped defaults and checked."""
         given = as_mapping(node)
-        defaults = OmegaConf.to_container(OmegaConf.load(config_dir().joinpath(*SHIPPED)), resolve=False)
+        defaults = OmegaConf.to_container(shipped_config(*SHIPPED), resolve=False)
         unknown = sorted(set(given) - {f.name for f in fields(cls)})
         if unknown:
             raise ConfigError(f"policy=vidar has no key(s) {', '.join(unknown)}; its keys are: "
