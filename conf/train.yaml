@@ -13,7 +13,7 @@ defaults:
   - _self_
   - experiment: null # a named experiment (conf/experiment/): experiment=idm_table4 reproduces one row in one command
 
-target: all          # what to train: video | idm | all
+target: all          # what to train: video | idm | progress (reranker=progress's model) | all
 seed: 0
 
 video:               # the shared rectified-flow LightningModule (vidar.video.module)

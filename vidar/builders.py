@@ -82,10 +82,28 @@ def build_reranker(node: DictConfig):
     return create_plugin("reranker", node, Reranker)
 
 
-def build_test_time_reranker(node: DictConfig | dict | None):
-    """The reranker a policy's node names, or None for `none` or null: no test-time scaling (K = 1 needs none)."""
+def build_test_time_reranker(node: DictConfig | dict | None, run: str | None = None):
+    """The reranker a policy's node names, or None for `none` or null: no test-time scaling (K = 1 needs none).
+
+    A reranker that reads a trained part of a run (`progress`: its `run` parameter) is given `run`, the policy's
+    run, when its node leaves `run` unset.
+    """
     if node is None or node.get("name") in (None, "none"):
         return None
-    from omegaconf import OmegaConf
+    from omegaconf import OmegaConf, open_dict
 
-    return build_reranker(node if OmegaConf.is_config(node) else OmegaConf.create(node))
+    node = OmegaConf.create(plain(node))
+    if run is not None and "run" in _parameters(registry.load("reranker", node.name)):
+        with open_dict(node):
+            params = node.setdefault("params", {})
+            if params.get("run") is None:
+                params.run = str(run)
+    return build_reranker(node)
+
+
+def _parameters(factory: Any) -> set[str]:
+    """The keyword parameters a plugin factory takes (none when it has no signature to read)."""
+    try:
+        return set(inspect.signature(factory).parameters)
+    except (TypeError, ValueError):
+        return set()

@@ -75,21 +75,26 @@ class RunPolicyFactory(IDMReplayFactory):
         if not isinstance(module, VideoDiffusionModule):
             return super().__call__(module)
         idm = self.idm(module)
-        return None if idm is None else from_parts(module, idm, self.data, self.policy)
+        return None if idm is None else from_parts(module, idm, self.data, self.policy, run=training_run(module))
 
     def idm(self, module: L.LightningModule):
         """The trained IDM to decode with (loaded once per run folder), or None when there is none yet."""
         from vidar.runs import has_idm, load_idm
 
-        run = self.idm_run
-        if run is None and module._trainer is not None:  # <run>/video/<stage> is where the stage trains
-            run = str(Path(module.trainer.default_root_dir).resolve().parents[1])
+        run = self.idm_run or training_run(module)
         if run is None or not has_idm(run) or not (Path(run) / "config.yaml").is_file():
             return None
         if self._idm is None or self._idm[0] != run:
             model, _ = load_idm(run, module.device)
             self._idm = (run, model)
         return self._idm[1]
+
+
+def training_run(module: L.LightningModule) -> str | None:
+    """The run folder a module trains in (<run>/video/<stage> is where a video stage trains), or None."""
+    if module._trainer is None:
+        return None
+    return str(Path(module.trainer.default_root_dir).resolve().parents[1])
 
 
 def resolve_factory(factory: PolicyFactory | str) -> PolicyFactory:

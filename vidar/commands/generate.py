@@ -53,7 +53,7 @@ def generate(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     device = next(module.parameters()).device
     videos = pipeline(first.to(device), [prompt], num_frames=cfg.num_frames or d.num_frames, seeds=seeds)[0].cpu()
 
-    ranking, reranker = None, builders.build_test_time_reranker(cfg.get("reranker"))
+    ranking, reranker = None, builders.build_test_time_reranker(cfg.get("reranker"), str(run))
     if reranker is not None and len(seeds) > 1:
         idm_run = cfg.get("idm_run") or run
         decoder = FrameDecoder(load_idm(idm_run, device)[0]) if has_idm(idm_run) else None

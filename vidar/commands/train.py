@@ -19,6 +19,7 @@ from vidar.embodiment import EmbodimentSpec, is_simulator
 from vidar.errors import ConfigError
 from vidar.runs import EMBODIMENT_RECORD
 from vidar.stages.idm import train_idm
+from vidar.stages.progress import train_progress
 from vidar.stages.video import train_video
 from vidar.training.distributed import require_strategy
 from vidar.training.settings import TrainSettings
@@ -137,6 +138,9 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     if run.target in ("idm", "all"):  # first: the video stages' simulator evaluation decodes with this IDM
         r = train_idm(run, run_dir, spec)
         summary["idm"] = r.__dict__ | {"folder": str(r.folder), "weights": str(r.weights)}
+    if run.progress is not None and run.target in ("progress", "all"):  # before the video stages, which rank with it
+        r = train_progress(run, run_dir, spec)
+        summary["progress"] = r.__dict__ | {"folder": str(r.folder), "weights": str(r.weights)}
     if run.target in ("video", "all"):
         summary["video"] = [r.__dict__ | {"folder": str(r.folder), "weights": str(r.weights)}
                             for r in train_video(run, run_dir)]

@@ -302,7 +302,8 @@ class ClipDataset(Dataset):
 
 
 class FrameDataset(Dataset):
-    """Every `stride`-th aggregated frame of every episode with its action, for inverse dynamics.
+    """Every `stride`-th aggregated frame of every episode with its action, for inverse dynamics, and its
+    `progress` through the episode (t / (T - 1), for the progress model).
 
     Each item reads its one frame from the file unless `episode_cache_mb` > 0 (as for ClipDataset).
     """
@@ -341,8 +342,10 @@ class FrameDataset(Dataset):
     def __getitem__(self, index: int) -> dict:
         episode_idx, t = self.items[index]
         frames, action, qpos, _ = self.store.load(episode_idx, np.array([t]))
+        steps = self.store.meta[episode_idx]["num_steps"]
         return {
             "frame": to_model_range(frames[0]),
+            "progress": torch.tensor(t / max(steps - 1, 1), dtype=torch.float32),
             "action": torch.from_numpy(np.ascontiguousarray(action[0])),
             "qpos": torch.from_numpy(np.ascontiguousarray(qpos[0])),
         }

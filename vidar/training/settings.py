@@ -19,7 +19,7 @@ from vidar.errors import ConfigError
 from vidar.nodes import plain
 from vidar.typed import as_mapping, typed, typed_value
 
-TARGETS = ("video", "idm", "all")
+TARGETS = ("video", "idm", "progress", "all")
 STAGE_DATA = ("target", "mixture")
 
 
@@ -96,6 +96,20 @@ class IDMTrainSettings:
 
 
 @dataclass(frozen=True)
+class ProgressTrainSettings:
+    """How the progress reranker's model trains (`reranker.train` of conf/reranker/progress.yaml)."""
+
+    max_steps: int
+    batch_size: int
+    stride: int
+    width: int
+    lr: float
+    warmup_steps: int
+    weight_decay: float
+    augment: dict[str, Any] | None
+
+
+@dataclass(frozen=True)
 class TrainSettings:
     """Everything `train` needs, resolved once from its config."""
 
@@ -107,6 +121,8 @@ class TrainSettings:
     backbone_optim: Optim
     idm_optim: Optim
     idm_train: IDMTrainSettings
+    progress: ProgressTrainSettings | None
+    """The progress stage's settings when the run's reranker is `progress` (its model is part of the run)."""
     backbone: DictConfig
     idm: DictConfig
     data: DictConfig
@@ -119,6 +135,12 @@ class TrainSettings:
         target = cfg.get("target")
         if target not in TARGETS:
             raise ConfigError(f"target={target!r} is not one of {', '.join(TARGETS)}")
+        reranker = cfg.get("reranker") or {}
+        progress = None
+        if reranker.get("name") == "progress":
+            progress = typed(ProgressTrainSettings, as_mapping(reranker.get("train")), "reranker.train")
+        elif target == "progress":
+            raise ConfigError("target=progress trains the progress reranker's model; choose it: reranker=progress")
         stages = tuple(typed(VideoStage, {"name": name, **as_mapping(node)}, f"stage.{name}")
                        for name, node in (as_mapping(cfg.get("stage"))).items())
         return cls(
@@ -130,6 +152,7 @@ class TrainSettings:
             backbone_optim=typed(Optim, as_mapping(cfg.backbone.get("optim")), "backbone.optim"),
             idm_optim=typed(Optim, as_mapping(cfg.idm.get("optim")), "idm.optim"),
             idm_train=typed(IDMTrainSettings, as_mapping(cfg.idm.get("train")), "idm.train"),
+            progress=progress,
             backbone=cfg.backbone, idm=cfg.idm, data=cfg.data,
             runner=OmegaConf.create({key: plain(cfg.get(key)) for key in ("trainer", "callbacks", "logger")}),
         )

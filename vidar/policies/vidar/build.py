@@ -18,12 +18,13 @@ from vidar.policies.vidar.settings import VidarSettings
 
 
 def from_parts(module, idm: torch.nn.Module, data: DictConfig, node: DictConfig | dict,
-               embodiment: str | EmbodimentSpec | None = None) -> VidarPolicy:
+               embodiment: str | EmbodimentSpec | None = None, run: str | Path | None = None) -> VidarPolicy:
     """A VidarPolicy over a live video module and IDM (the training callback), or ones loaded from runs.
 
     `data` is the video run's data node (clip rate, frame size); `node` the policy settings (`VidarSettings`:
     the keys of conf/policy/vidar.yaml, the others from that file); `embodiment` the robot it acts for (the
-    IDM's run's; by default the one data.embodiment names, `auto` being the simulator's).
+    IDM's run's; by default the one data.embodiment names, `auto` being the simulator's); `run` the run the
+    video model belongs to, for a reranker that reads a trained part of it (`progress`).
     """
     settings = VidarSettings.from_node(node)
     settings.check_mode()
@@ -31,7 +32,7 @@ def from_parts(module, idm: torch.nn.Module, data: DictConfig, node: DictConfig 
                                sampler=settings.sampler, max_batch=settings.max_batch, precision=settings.precision)
     decoder = FrameDecoder(idm, precision=settings.idm_precision)
     return VidarPolicy(
-        pipeline, decoder, builders.build_test_time_reranker(settings.reranker),
+        pipeline, decoder, builders.build_test_time_reranker(settings.reranker, None if run is None else str(run)),
         height=data.height, width=data.width, num_frames=settings.num_frames or data.num_frames, fps=data.fps,
         candidates=settings.candidates, mode=settings.mode, replan_every=settings.replan_every, seed=settings.seed,
         embodiment=embodiment if embodiment is not None else simulator_default(data.get("embodiment")),
@@ -64,4 +65,4 @@ def build(node: DictConfig) -> Policy:
         raise ConfigError(f"the IDM of {idm_run} reads {idm_cfg.data.height}x{idm_cfg.data.width} frames but the "
                           f"video model of {settings.run} imagines {cfg.data.height}x{cfg.data.width}; "
                           "use runs of one size")
-    return from_parts(module, idm, cfg.data, node, run_embodiment(idm_run, idm_cfg))
+    return from_parts(module, idm, cfg.data, node, run_embodiment(idm_run, idm_cfg), run=settings.run)

@@ -1,0 +1,124 @@
+"""The progress reranker: its model's targets, its stage in `train`, its ranking of crafted clips; and the
+random pick it is compared with."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from vidar import builders
+from vidar.checkpoints import save_weights
+from vidar.commands.train import train
+from vidar.data.clips import FrameDataset
+from vidar.data.synthetic import ensure_synthetic_dataset
+from vidar.errors import ConfigError
+from vidar.progress import ProgressModel, ProgressModule, load_progress_model
+from vidar.rerank.base import Candidates, checked_ranking
+from vidar.rerank.progress import ProgressReranker
+from vidar.rerank.random_pick import RandomReranker
+
+
+def test_each_frame_is_labelled_with_its_progress_through_the_episode(tmp_path):
+    ensure_synthetic_dataset(tmp_path, episodes=2, num_steps=11)
+    dataset = FrameDataset(sorted(tmp_path.glob("*.hdf5")), height=24, width=16, stride=1)
+    progress = [float(dataset[i]["progress"]) for i in range(len(dataset))]
+    assert progress[:11] == pytest.approx([t / 10 for t in range(11)]) and progress[11:] == progress[:11]
+
+
+def grey(level: float, size=(3, 24, 16)) -> torch.Tensor:
+    return torch.full(size, level)
+
+
+def brightness_model(steps: int = 150) -> ProgressModel:
+    """A progress model taught that progress is brightness: a frame of level 2p - 1 is at progress p."""
+    torch.manual_seed(0)
+    model = ProgressModel(width=4)
+    module = ProgressModule(model, lr=1e-2, warmup_steps=0, weight_decay=0.0)
+    optimizer = module.configure_optimizers()["optimizer"]
+    for _ in range(steps):
+        p = torch.rand(32)
+        frames = (2 * p - 1)[:, None, None, None].expand(32, 3, 24, 16) + 0.02 * torch.randn(32, 3, 24, 16)
+        loss = module._loss({"frame": frames, "progress": p})
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    return model.eval()
+
+
+def clip(levels: list[float]) -> torch.Tensor:
+    return torch.stack([grey(level) for level in levels])
+
+
+def test_the_progress_reranker_prefers_the_clip_that_gets_furthest_without_going_back(tmp_path):
+    model = brightness_model()
+    with torch.no_grad():
+        readings = model(torch.stack([grey(-0.8), grey(0.0), grey(0.8)]))
+    assert readings[0] < 0.25 and 0.35 < readings[1] < 0.65 and readings[2] > 0.75  # it learned the task
+    path = save_weights(ProgressModule(model, 1.0, 0, 0.0), tmp_path / "weights.safetensors", model.identity)
+
+    reranker = ProgressReranker(model=str(path))
+    videos = torch.stack([
+        clip([-0.8, -0.4, 0.0, 0.2]),   # gets to 0.6 steadily
+        clip([-0.8, -0.2, 0.4, 0.6]),   # gets to 0.8 steadily: the best
+        clip([-0.8, 0.6, 0.9, 0.0]),    # passes 0.95, then falls back to 0.5
+    ])
+    ranking = checked_ranking(reranker, Candidates(videos, videos[0, 0], "lift the cube"))
+    assert ranking.best == 1
+    assert ranking.scores[1] > ranking.scores[0] > ranking.scores[2]
+    assert ranking.details[2]["regress"] < -0.3 and ranking.details[1]["regress"] == pytest.approx(0.0, abs=0.02)
+    assert ranking.details[1]["progress"] == pytest.approx(0.8, abs=0.1)
+
+
+def test_the_progress_model_file_is_checked(tmp_path):
+    with pytest.raises(ConfigError, match="train one with `python -m vidar train target=progress"):
+        load_progress_model(tmp_path / "missing.safetensors")
+    other = torch.nn.Linear(2, 2)
+    save_weights(other, tmp_path / "idm.safetensors", {"name": "resnet", "params": "{}"})
+    with pytest.raises(ConfigError, match="holds weights of resnet, not a progress model"):
+        load_progress_model(tmp_path / "idm.safetensors")
+    with pytest.raises(ConfigError, match="needs its progress model"):
+        ProgressReranker()
+
+
+def test_a_policy_gives_the_progress_reranker_its_run(tmp_path):
+    model = ProgressModel(width=4)
+    save_weights(ProgressModule(model, 1.0, 0, 0.0), tmp_path / "progress" / "weights.safetensors", model.identity)
+    node = {"name": "progress", "params": {"run": None, "model": None}}
+    reranker = builders.build_test_time_reranker(node, run=str(tmp_path))
+    assert isinstance(reranker, ProgressReranker) and reranker.path == tmp_path / "progress" / "weights.safetensors"
+    assert not isinstance(builders.build_test_time_reranker({"name": "heuristic"}, run=str(tmp_path)), ProgressReranker)
+
+
+def test_train_target_progress_trains_saves_and_resumes_the_progress_stage(compose_config, tmp_path):
+    overrides = ["reranker=progress", "target=progress", "reranker.train.max_steps=30", "reranker.train.width=4",
+                 "reranker.train.batch_size=8", "trainer.max_steps=-1", "data.generate.num_steps=30"]
+    cfg = compose_config(*overrides, f"data.root={tmp_path / 'demos'}")
+    summary = train(cfg, tmp_path / "run")
+    assert summary["progress"]["global_step"] == 30 and "video" not in summary and "idm" not in summary
+    metrics = [line.split(",") for line in
+               (tmp_path / "run" / "progress" / "version_0" / "metrics.csv").read_text().splitlines()]
+    header, rows = metrics[0], metrics[1:]
+    column = header.index("progress/train_l1")
+    losses = [float(r[column]) for r in rows if r[column]]
+    assert losses[-1] < losses[0]  # training reduces the loss
+    model = load_progress_model(tmp_path / "run" / "progress" / "weights.safetensors")
+    assert model.width == 4
+    again = train(compose_config(*overrides, f"data.root={tmp_path / 'demos'}"), tmp_path / "run")
+    assert again["progress"]["skipped"]  # a finished stage is skipped on a rerun
+    with pytest.raises(ConfigError, match="target=progress trains the progress reranker's model; choose it"):
+        train(compose_config("target=progress"), tmp_path / "other")
+    stage = json.loads((tmp_path / "run" / "progress" / "stage.json").read_text())
+    assert stage["global_step"] == 30
+
+
+def test_the_random_pick_is_seeded_and_uses_every_index():
+    videos = torch.zeros(4, 3, 3, 8, 8)
+    candidates = Candidates(videos, videos[0, 0], "x")
+    picks = [RandomReranker(seed=3).rank(candidates).best for _ in range(3)]
+    assert len(set(picks)) == 1  # the same seed, the same first pick
+    reranker = RandomReranker(seed=3)
+    many = [reranker.rank(candidates).best for _ in range(200)]
+    assert set(many) == {0, 1, 2, 3} and max(many.count(k) for k in range(4)) < 80
+    assert reranker.fork().rank(candidates).best == picks[0]
