@@ -3,7 +3,7 @@ defaults:
   - hydra/vidar: command
   - render: sim
   - policy: scripted
-  - reranker: heuristic    # what policy=vidar ranks its K candidates with (heuristic | action | none | clip | vlm)
+  - reranker: heuristic    # what policy=vidar ranks its K candidates with (heuristic | progress | action | random | none | clip | vlm)
   - _self_
 
 task: transfer_cube        # transfer_cube | insertion

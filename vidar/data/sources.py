@@ -7,6 +7,7 @@ generating missing episodes.
 
 from __future__ import annotations
 
+import inspect
 import logging
 from pathlib import Path
 from typing import Any
@@ -41,7 +42,15 @@ def _generate(root: Path, generate: dict[str, Any]) -> None:
     if kind not in known:
         raise ConfigError(f"data generate.kind={kind!r} is not one of {', '.join(known)} (episode generators "
                           "register under the entry-point group vidar.generators)")
-    registry.load("generator", kind)(root, **settings)
+    generator = registry.load("generator", kind)
+    try:
+        inspect.signature(generator).bind(root, **settings)
+    except TypeError as exc:  # a key another generator takes (e.g. the simulator's `task` for synthetic)
+        raise ConfigError(f"data generate (kind={kind}) has keys {sorted(settings)} that its generator does not take "
+                          f"({exc}); give it only its own keys") from exc
+    except ValueError:  # no signature to check: let the call say
+        pass
+    generator(root, **settings)
 
 
 SOURCE_KEYS = ("instruction", "weight", "format", "cameras", "episodes", "embodiment", "robot", "keys")

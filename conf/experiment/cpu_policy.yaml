@@ -1,0 +1,51 @@
+# @package _global_
+# The whole policy from scratch on 2 CPU cores in one resumable command (issue 24): 24 clean transfer-cube
+# demonstrations collected, the ResNet IDM, the progress reranker's model and the tiny DiT trained on the
+# target only, then the Vidar policy (K = 4, progress reranker, open loop) evaluated on 10 unseen seeds:
+#   python -m vidar train experiment=cpu_policy hydra.run.dir=RUN        # rerun the same line to resume
+# The run's other rows on the same seeds (docs/results/policy.md), RERANKER = none (K = 1), heuristic, random:
+#   python -m vidar eval policy=vidar policy.run=RUN policy.candidates=4 policy.mode=open_loop \
+#       policy.sampler=unipc policy.steps=10 reranker=RERANKER episodes=10 stop_on_success=true
+defaults:
+  - override /reranker: progress
+  - override /callbacks: sim_eval
+  - override /stage: [finetune]    # no pre-training: every minute goes to the target
+
+target: all
+stage:
+  finetune:
+    max_steps: 3000
+
+data:
+  root: ${data.cache}/sim/cpu_policy/transfer_cube_clean
+  generate: {kind: sim, task: transfer_cube, episodes: 24, split: clean, seed: 0, height: '${render.height}', width: '${render.width}', frame_stride: '${render.frame_stride}'}
+  val_episodes: 2
+  fps: 5                   # 8 frames at 5 fps: 1.4 s of future per plan
+  num_frames: 8
+  episode_cache_mb: 256    # whole aggregated episodes in memory (72x64: 1.1 MB each)
+  mixture: []
+  idm_eval: null
+
+idm:
+  train:
+    max_steps: 1000
+  optim:
+    warmup_steps: 100
+
+reranker:
+  train:
+    max_steps: 300
+
+trainer:
+  val_check_interval: 500
+  enable_progress_bar: false
+  log_every_n_steps: 50
+
+callbacks:
+  checkpoint:
+    every_n_train_steps: 250
+  aloha_eval:
+    episodes: 10
+    policy_factory:
+      policy:
+        candidates: 4
