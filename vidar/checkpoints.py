@@ -158,12 +158,17 @@ def tied_copies(module: torch.nn.Module) -> set[str]:
     return copies
 
 
-def load_weights(module: torch.nn.Module, path: Path, identity: dict[str, str]) -> None:
-    """Load weights saved by `save_weights`, refusing weights of another model instead of a partial load."""
+def stored_identity(path: Path) -> dict[str, str]:
+    """The identity a weights file was saved with by `save_weights` ({} for a file without one)."""
     from safetensors import safe_open
 
-    with safe_open(str(path), framework="pt") as f:
-        stored = json.loads((f.metadata() or {}).get("vidar", "{}"))
+    with safe_open(str(path), framework="pt") as handle:
+        return json.loads((handle.metadata() or {}).get("vidar", "{}"))
+
+
+def load_weights(module: torch.nn.Module, path: Path, identity: dict[str, str]) -> None:
+    """Load weights saved by `save_weights`, refusing weights of another model instead of a partial load."""
+    stored = stored_identity(path)
     if not same_model(stored, identity):
         raise ConfigError(
             f"{path} holds weights of {stored or 'an unknown model'}, not of {identity}; "

@@ -11,15 +11,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import lightning as L
 import torch
-from safetensors import safe_open
 from torch import Tensor, nn
 
-from vidar.checkpoints import load_weights
 from vidar.errors import ConfigError
 from vidar.training.checks import require_finite_loss
-from vidar.training.schedules import warmup_constant
+from vidar.training.frame_models import FrameModelModule
 
 NAME = "progress"
 """The model's name in its weights' identity."""
@@ -58,16 +55,11 @@ def progress_identity(width: int) -> dict[str, str]:
     return {"name": NAME, "params": json.dumps({"width": int(width)}, sort_keys=True)}
 
 
-class ProgressModule(L.LightningModule):
+class ProgressModule(FrameModelModule):
     """Trains a ProgressModel on batches with `frame` [B, 3, H, W] and `progress` [B] (FrameDataset's), with an
     L1 loss, AdamW and a linear warm-up; validation logs `progress/val_l1`."""
 
-    def __init__(self, model: ProgressModel, lr: float, warmup_steps: int, weight_decay: float) -> None:
-        super().__init__()
-        if not lr > 0:
-            raise ConfigError(f"the progress model's lr must be positive, got {lr}")
-        self.model = model
-        self.lr, self.warmup_steps, self.weight_decay = float(lr), int(warmup_steps), float(weight_decay)
+    what = "progress model"
 
     def _loss(self, batch: dict[str, Tensor]) -> Tensor:
         return (self.model(batch["frame"]) - batch["progress"].float()).abs().mean()
@@ -81,24 +73,9 @@ class ProgressModule(L.LightningModule):
     def validation_step(self, batch: dict[str, Tensor], batch_idx: int, dataloader_idx: int = 0) -> None:
         self.log("progress/val_l1", self._loss(batch), add_dataloader_idx=False)
 
-    def configure_optimizers(self):
-        optimizer = torch.optim.AdamW(self.model.parameters(), lr=self.lr, weight_decay=self.weight_decay)
-        schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, warmup_constant(self.warmup_steps))
-        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": schedule, "interval": "step"}}
 
 
 def load_progress_model(path: str | Path) -> ProgressModel:
     """The progress model saved in `path` (a stage's weights.safetensors), in eval mode on the CPU."""
-    path = Path(str(path)).expanduser()
-    if not path.is_file():
-        raise ConfigError(f"no progress model at {path}; train one with `python -m vidar train target=progress "
-                          "reranker=progress hydra.run.dir=RUN` (or target=all), or give reranker.params.model=FILE")
-    with safe_open(str(path), "pt") as handle:
-        stored = json.loads((handle.metadata() or {}).get("vidar", "{}"))
-    if stored.get("name") != NAME:
-        raise ConfigError(f"{path} holds weights of {stored.get('name') or 'an unnamed model'}, not a progress model; "
-                          "give the progress stage's weights (RUN/progress/weights.safetensors)")
-    model = ProgressModel(**json.loads(stored["params"]))
-    module = ProgressModule(model, lr=1.0, warmup_steps=0, weight_decay=0.0)  # what the stage saved: the module
-    load_weights(module, path, model.identity)
-    return model.eval()
+    return ProgressModule.load(path, NAME, ProgressModel, "train one with `python -m vidar train target=progress "
+                               "reranker=progress hydra.run.dir=RUN` (or target=all), or give reranker.params.model=FILE")

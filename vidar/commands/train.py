@@ -13,11 +13,12 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from vidar import builders
 from vidar.atomic import write_json
-from vidar.checkpoints import RUN_CONFIG
+from vidar.checkpoints import RUN_CONFIG, WEIGHTS
 from vidar.data.sources import target_embodiment
 from vidar.embodiment import EmbodimentSpec, is_simulator
 from vidar.errors import ConfigError
 from vidar.runs import EMBODIMENT_RECORD
+from vidar.stages.autoencoder import FOLDER as AUTOENCODER, train_autoencoder
 from vidar.stages.idm import train_idm
 from vidar.stages.progress import train_progress
 from vidar.stages.video import train_video
@@ -129,6 +130,11 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     spec = target_embodiment(cfg.data)  # collects the target's episodes first when they are missing
     for_embodiment(cfg, spec)
     run = TrainSettings.from_config(cfg)
+    codec = run.autoencoder if run.target in ("video", "all") else None
+    if codec is not None:  # a latent backbone's codec trained by this run: its file is the backbone's `pretrained`
+        with open_dict(cfg):
+            cfg.backbone.params.pretrained = str((run_dir / AUTOENCODER / WEIGHTS).resolve())
+        run = TrainSettings.from_config(cfg)
     if needs_simulator(cfg):  # once the config fits the embodiment: a robot the simulator does not run needs none
         require_simulator()
     if rank_zero_only.rank == 0:  # written first, so a run still training can be generated from and evaluated
@@ -137,13 +143,15 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     summary: dict[str, Any] = {"target": run.target, "run_dir": str(run_dir)}
     if run.target in ("idm", "all"):  # first: the video stages' simulator evaluation decodes with this IDM
         r = train_idm(run, run_dir, spec)
-        summary["idm"] = r.__dict__ | {"folder": str(r.folder), "weights": str(r.weights)}
+        summary["idm"] = r.as_dict()
     if run.progress is not None and run.target in ("progress", "all"):  # before the video stages, which rank with it
         r = train_progress(run, run_dir, spec)
-        summary["progress"] = r.__dict__ | {"folder": str(r.folder), "weights": str(r.weights)}
+        summary["progress"] = r.as_dict()
+    if codec is not None:
+        r = train_autoencoder(run, codec, run_dir, spec)
+        summary["autoencoder"] = r.as_dict()
     if run.target in ("video", "all"):
-        summary["video"] = [r.__dict__ | {"folder": str(r.folder), "weights": str(r.weights)}
-                            for r in train_video(run, run_dir)]
+        summary["video"] = [r.as_dict() for r in train_video(run, run_dir)]
     if rank_zero_only.rank == 0:  # one writer under DDP
         summary["evaluations"] = evaluations(run_dir)
         write_json(run_dir / "train_summary.json", summary)

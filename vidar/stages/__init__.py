@@ -11,7 +11,9 @@ module, data and trainer from the run's typed settings (`vidar.training.settings
 from __future__ import annotations
 
 import logging
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -38,6 +40,10 @@ class StageResult:
     resumed_from_step: int | None
     global_step: int
     skipped: bool
+
+    def as_dict(self) -> dict[str, Any]:
+        """For train_summary.json (paths as strings)."""
+        return self.__dict__ | {"folder": str(self.folder), "weights": str(self.weights)}
 
 
 class Stage(Protocol):
@@ -142,6 +148,52 @@ def build_trainer(
 
         callbacks.append(StepProgressBar())
     return instantiate(node, logger=build_logger(runner, stage_dir), callbacks=callbacks, **overrides)
+
+
+class FrameStage(ABC):
+    """A stage that trains a small model from scratch on the target's single frames (the progress model, the
+    frame autoencoder). `settings` holds batch_size, stride, augment and max_steps; a subclass names the stage
+    and builds its model (which has an `identity`) and the LightningModule around it."""
+
+    name: str
+
+    def __init__(self, run: Any, settings: Any, spec: Any) -> None:
+        self.run, self.settings, self.spec = run, settings, spec
+
+    @abstractmethod
+    def build_model(self) -> torch.nn.Module:
+        """The model, freshly initialised."""
+
+    @abstractmethod
+    def build_module(self, model: torch.nn.Module) -> L.LightningModule:
+        """The LightningModule that trains `model`."""
+
+    @property
+    def identity(self) -> dict[str, str]:
+        return self.model.identity
+
+    @cached_property
+    def model(self) -> torch.nn.Module:
+        return self.build_model()
+
+    @cached_property
+    def module(self) -> L.LightningModule:
+        return self.build_module(self.model)
+
+    @cached_property
+    def datamodule(self) -> L.LightningDataModule:
+        from vidar.data.datamodule import FrameDataModule
+        from vidar.data.sources import target_source
+
+        run, s = self.run, self.settings
+        return FrameDataModule(
+            [target_source(run.data)], height=run.clips.height, width=run.clips.width, batch_size=s.batch_size,
+            num_workers=run.clips.num_workers, val_episodes=run.clips.val_episodes, stride=s.stride, seed=run.seed,
+            embodiment=self.spec, augment=s.augment, episode_cache_mb=run.clips.episode_cache_mb,
+        )
+
+    def trainer(self, folder: Path) -> L.Trainer:
+        return build_trainer(self.run.runner, folder, self.settings.max_steps, model=self.model)
 
 
 def validated_at_end(trainer: L.Trainer) -> bool:

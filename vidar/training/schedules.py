@@ -26,3 +26,13 @@ def warmup_cosine(warmup_steps: int, total_steps: int | None) -> Callable[[int],
         return 0.5 * (1.0 + math.cos(math.pi * progress))
 
     return factor
+
+
+def adamw_with_warmup(parameters, lr: float, warmup_steps: int, weight_decay: float,
+                      betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> dict:
+    """Lightning's `configure_optimizers` answer for AdamW with a per-step linear warm-up, then a constant rate."""
+    import torch
+
+    optimizer = torch.optim.AdamW(parameters, lr=lr, betas=betas, eps=eps, weight_decay=weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, warmup_constant(warmup_steps))
+    return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

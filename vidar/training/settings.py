@@ -110,6 +110,23 @@ class ProgressTrainSettings:
 
 
 @dataclass(frozen=True)
+class AutoencoderTrainSettings:
+    """The frame autoencoder a latent backbone needs (`backbone.autoencoder` of conf/backbone/latent_dit.yaml),
+    trained by the run's autoencoder stage when `backbone.params.pretrained` is null."""
+
+    width: int
+    latent_channels: int
+    levels: int
+    max_steps: int
+    batch_size: int
+    stride: int
+    lr: float
+    warmup_steps: int
+    weight_decay: float
+    augment: dict[str, Any] | None
+
+
+@dataclass(frozen=True)
 class TrainSettings:
     """Everything `train` needs, resolved once from its config."""
 
@@ -123,6 +140,8 @@ class TrainSettings:
     idm_train: IDMTrainSettings
     progress: ProgressTrainSettings | None
     """The progress stage's settings when the run's reranker is `progress` (its model is part of the run)."""
+    autoencoder: AutoencoderTrainSettings | None
+    """The autoencoder stage's settings when the backbone has an `autoencoder` node and no `pretrained` one."""
     backbone: DictConfig
     idm: DictConfig
     data: DictConfig
@@ -153,9 +172,18 @@ class TrainSettings:
             idm_optim=typed(Optim, as_mapping(cfg.idm.get("optim")), "idm.optim"),
             idm_train=typed(IDMTrainSettings, as_mapping(cfg.idm.get("train")), "idm.train"),
             progress=progress,
+            autoencoder=autoencoder_settings(cfg.backbone),
             backbone=cfg.backbone, idm=cfg.idm, data=cfg.data,
             runner=OmegaConf.create({key: plain(cfg.get(key)) for key in ("trainer", "callbacks", "logger")}),
         )
+
+
+def autoencoder_settings(backbone: DictConfig) -> AutoencoderTrainSettings | None:
+    """What the run's autoencoder stage trains, or None when the backbone has its codec (or needs none)."""
+    node = backbone.get("autoencoder")
+    if node is None or (backbone.get("params") or {}).get("pretrained") is not None:
+        return None
+    return typed(AutoencoderTrainSettings, as_mapping(node), "backbone.autoencoder")
 
 
 def typed_seed(value: Any) -> int:

@@ -47,10 +47,13 @@ def _digest(*parts: str) -> str:
 
 
 def weights_fingerprint(folder: str | os.PathLike | None) -> list[list[Any]]:
-    """(relative path, size, mtime_ns) of every file under a weights folder; [] without one."""
+    """(relative path, size, mtime_ns) of every file under a weights folder, or of a weights file (latent_dit's
+    autoencoder); [] without one."""
     if not folder:
         return []
     root = Path(folder).expanduser()
+    if root.is_file():
+        return [[root.name, root.stat().st_size, root.stat().st_mtime_ns]]
     if not root.is_dir():
         return []
     return [[str(p.relative_to(root)), p.stat().st_size, p.stat().st_mtime_ns]

@@ -15,7 +15,7 @@ from vidar.atomic import write_json
 from vidar.backbones.base import Backbone, TextCondition
 from vidar.training.checks import require_finite_loss
 from vidar.training.distributed import clip_gradients, sharded
-from vidar.training.schedules import warmup_constant
+from vidar.training.schedules import adamw_with_warmup
 from vidar.video import flow
 from vidar.video.cache import EncodingCache
 from vidar.video.pipeline import VideoPipeline
@@ -140,12 +140,8 @@ class VideoDiffusionModule(L.LightningModule):
 
     def configure_optimizers(self):
         hp = self.hparams
-        optimizer = torch.optim.AdamW(
-            list(self.backbone.trainable_parameters()), lr=hp.lr, betas=tuple(hp.betas), eps=hp.eps,
-            weight_decay=hp.weight_decay,
-        )
-        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, warmup_constant(hp.warmup_steps))
-        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+        return adamw_with_warmup(list(self.backbone.trainable_parameters()), hp.lr, hp.warmup_steps, hp.weight_decay,
+                                 betas=tuple(hp.betas), eps=hp.eps)
 
     # --- sampling ------------------------------------------------------------------------------
 

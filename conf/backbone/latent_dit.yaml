@@ -1,0 +1,29 @@
+# The tiny DiT in the latent space of a frozen frame autoencoder (vidar.backbones.latent_dit): the shape of
+# wan22 / hunyuan (frozen VAE + trained transformer) at CPU scale. With pretrained: null, `train` first trains
+# the autoencoder on the target's frames (its autoencoder stage, RUN/autoencoder/weights.safetensors).
+name: latent_dit
+params:
+  pretrained: null           # the frame autoencoder's weights file; null: this run trains one (below)
+  dim: 192
+  depth: 4
+  heads: 6
+  patch_size: [1, 2, 2]      # on 18x16 latents of 72x64 frames: 9x8 tokens a frame
+  text_dim: 64
+  text_layers: 2
+  concat_first_frame: true
+  prediction: x
+optim:
+  lr: 5.0e-4
+  warmup_steps: 20
+  weight_decay: 0.0
+autoencoder:                 # the autoencoder stage (when params.pretrained is null)
+  width: 32                  # channels of the first level (doubling per level)
+  latent_channels: 8
+  levels: 2                  # spatial compression 2**levels (72x64 -> 18x16)
+  max_steps: 1500
+  batch_size: 32
+  stride: 1
+  lr: 1.0e-3
+  warmup_steps: 50
+  weight_decay: 0.0
+  augment: null
