@@ -33,7 +33,7 @@ def test_the_autoencoder_stage_trains_then_the_dit_trains_on_its_cached_latents(
 
     weights = tmp_path / "run" / "autoencoder" / "weights.safetensors"
     saved = OmegaConf.load(tmp_path / "run" / "config.yaml")
-    assert saved.backbone.params.pretrained == str(weights.resolve())  # the run's config names its codec
+    assert saved.backbone.pretrained == str(weights.resolve())  # the run's config names its codec
     metrics = (tmp_path / "run" / "autoencoder" / "version_0" / "metrics.csv").read_text().splitlines()
     column = metrics[0].split(",").index("autoencoder/train_loss")
     losses = [float(row.split(",")[column]) for row in metrics[1:] if row.split(",")[column]]

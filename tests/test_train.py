@@ -99,7 +99,7 @@ def test_unknown_plugin_on_the_command_line_is_one_line_and_exit_2(run_cli):
     result = run_cli("train", "backbone=nope")
     assert result.returncode == 2
     assert result.stderr.strip().count("\n") == 0 and "Traceback" not in result.stderr
-    assert "unknown backbone 'nope'; available: hunyuan, tiny_dit, wan22" in result.stderr
+    assert "unknown backbone 'nope'; available: hunyuan, latent_dit, tiny_dit, wan22" in result.stderr
 
 
 def test_usage_and_command_help(run_cli):

@@ -2,8 +2,9 @@
 # wan22 / hunyuan (frozen VAE + trained transformer) at CPU scale. With pretrained: null, `train` first trains
 # the autoencoder on the target's frames (its autoencoder stage, RUN/autoencoder/weights.safetensors).
 name: latent_dit
+pretrained: null             # the frame autoencoder's weights file; null: this run trains one (below)
 params:
-  pretrained: null           # the frame autoencoder's weights file; null: this run trains one (below)
+  pretrained: ${backbone.pretrained}
   dim: 192
   depth: 4
   heads: 6
@@ -16,7 +17,7 @@ optim:
   lr: 5.0e-4
   warmup_steps: 20
   weight_decay: 0.0
-autoencoder:                 # the autoencoder stage (when params.pretrained is null)
+autoencoder:                 # the autoencoder stage (when pretrained is null)
   width: 32                  # channels of the first level (doubling per level)
   latent_channels: 8
   levels: 2                  # spatial compression 2**levels (72x64 -> 18x16)

@@ -129,7 +129,7 @@ class FrameAutoencoderModule(FrameModelModule):
 def load_frame_autoencoder(path: str | Path) -> FrameAutoencoder:
     """The frame autoencoder saved in `path` (an autoencoder stage's weights.safetensors), frozen, in eval mode."""
     model = FrameAutoencoderModule.load(
-        path, NAME, FrameAutoencoder, "leave backbone.params.pretrained=null so `python -m vidar train "
+        path, NAME, FrameAutoencoder, "leave backbone.pretrained=null so `python -m vidar train "
         "backbone=latent_dit` trains one (its autoencoder stage), or give a run's autoencoder/weights.safetensors")
     for parameter in model.parameters():
         parameter.requires_grad_(False)

@@ -2,8 +2,8 @@
 (frozen VAE + trained transformer) at CPU scale.
 
 `pretrained` is the frame autoencoder's weights file (`vidar.backbones.frame_autoencoder`); a run with
-`pretrained: null` trains one first, as its autoencoder stage (RUN/autoencoder/weights.safetensors), and fills
-the path in. The codec and the hashed-word text encoder are frozen (`frozen_encoders`), so
+`backbone.pretrained: null` trains one first, as its autoencoder stage (RUN/autoencoder/weights.safetensors),
+and fills the path in (a run moved elsewhere points at it again with `pretrained=`, as for wan22). The codec and the hashed-word text encoder are frozen (`frozen_encoders`), so
 `video.encoding_cache: auto` keeps every clip's latents and every prompt's embedding on disk, keyed by the
 autoencoder file among the rest. The transformer (`TinyDiT` over `latent_channels` channels, small patches)
 is what trains.
@@ -31,7 +31,7 @@ class LatentDiT(Backbone):
     def __init__(self, pretrained: str | None = None, **dit: Any) -> None:
         super().__init__()
         if pretrained is None:
-            raise ConfigError("backbone=latent_dit needs its frame autoencoder: backbone.params.pretrained=FILE (a "
+            raise ConfigError("backbone=latent_dit needs its frame autoencoder: backbone.pretrained=FILE (a "
                               "run's autoencoder/weights.safetensors), or `python -m vidar train` with it null, "
                               "which trains one first")
         self.codec = load_frame_autoencoder(pretrained)
@@ -46,7 +46,7 @@ class LatentDiT(Backbone):
     def preflight(cls, pretrained: str | None = None, **dit: Any) -> None:
         """A given autoencoder file must exist (null: the run trains one)."""
         if pretrained is not None and not Path(str(pretrained)).expanduser().is_file():
-            raise ConfigError(f"backbone.params.pretrained={pretrained} is not a file; give a run's "
+            raise ConfigError(f"backbone.pretrained={pretrained} is not a file; give a run's "
                               "autoencoder/weights.safetensors, or leave it null to train one in this run")
 
     def train(self, mode: bool = True) -> LatentDiT:

@@ -133,7 +133,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     codec = run.autoencoder if run.target in ("video", "all") else None
     if codec is not None:  # a latent backbone's codec trained by this run: its file is the backbone's `pretrained`
         with open_dict(cfg):
-            cfg.backbone.params.pretrained = str((run_dir / AUTOENCODER / WEIGHTS).resolve())
+            cfg.backbone.pretrained = str((run_dir / AUTOENCODER / WEIGHTS).resolve())
         run = TrainSettings.from_config(cfg)
     if needs_simulator(cfg):  # once the config fits the embodiment: a robot the simulator does not run needs none
         require_simulator()

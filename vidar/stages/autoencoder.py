@@ -1,4 +1,4 @@
-"""The frame autoencoder's stage: a latent backbone's codec (`backbone=latent_dit` with `params.pretrained`
+"""The frame autoencoder's stage: a latent backbone's codec (`backbone=latent_dit` with `pretrained`
 null) trained on the target's frames before the video stages, which then train in its latent space."""
 
 from __future__ import annotations
@@ -36,5 +36,5 @@ def train_autoencoder(run: TrainSettings, settings: AutoencoderTrainSettings | N
     """Train (or skip, or resume) the frame autoencoder into RUN/autoencoder/weights.safetensors."""
     if settings is None:
         raise ConfigError("the autoencoder stage trains a latent backbone's codec; choose backbone=latent_dit with "
-                          "backbone.params.pretrained=null")
+                          "backbone.pretrained=null")
     return run_stage(AutoencoderTraining(run, settings, spec), run_dir / FOLDER)

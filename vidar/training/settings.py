@@ -112,7 +112,7 @@ class ProgressTrainSettings:
 @dataclass(frozen=True)
 class AutoencoderTrainSettings:
     """The frame autoencoder a latent backbone needs (`backbone.autoencoder` of conf/backbone/latent_dit.yaml),
-    trained by the run's autoencoder stage when `backbone.params.pretrained` is null."""
+    trained by the run's autoencoder stage when `backbone.pretrained` is null."""
 
     width: int
     latent_channels: int
