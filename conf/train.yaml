@@ -13,7 +13,8 @@ defaults:
   - _self_
   - experiment: null # a named experiment (conf/experiment/): experiment=idm_table4 reproduces one row in one command
 
-target: all          # what to train: video | idm | progress (reranker=progress's model) | all
+target: all          # what to train: video | idm | progress (reranker=progress's model) | bc (the baseline
+                     # below) | all (idm, progress when reranker=progress, then video)
 seed: 0
 
 video:               # the shared rectified-flow LightningModule (vidar.video.module)
@@ -31,6 +32,22 @@ video:               # the shared rectified-flow LightningModule (vidar.video.mo
   encoding_cache: auto             # cache VAE latents + text embeddings on disk: auto (backbones with frozen
                                    # encoders: wan22, hunyuan) | true | false; keyed by backbone + data hash
   encoding_cache_dir: ${oc.env:VIDAR_CACHE,'~/.cache/vidar'}/encodings
+
+bc:                  # target=bc: the direct visuomotor baseline (vidar.policies.bc; eval with policy=bc policy.run=RUN)
+  chunk: 20          # actions predicted per observation, at the demonstrations' stored rate (20 at 10 Hz: 2 s)
+  dim: 128           # transformer width, heads and encoder / decoder layers
+  heads: 4
+  layers: 2
+  width: 32          # the conv stem's first channels (frames -> a grid of tokens at 1/8 of the frame)
+  max_steps: 2000
+  batch_size: 16
+  stride: 1
+  lr: 5.0e-4
+  warmup_steps: 100
+  weight_decay: 1.0e-2
+  augment:
+    color_jitter: 0.2
+    flip: false
 
 hydra:
   callbacks:

@@ -40,7 +40,7 @@ def brightness_model(steps: int = 150) -> ProgressModel:
     for _ in range(steps):
         p = torch.rand(32)
         frames = (2 * p - 1)[:, None, None, None].expand(32, 3, 24, 16) + 0.02 * torch.randn(32, 3, 24, 16)
-        loss = module._loss({"frame": frames, "progress": p})
+        loss = module.loss({"frame": frames, "progress": p})
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()

@@ -31,7 +31,7 @@ def test_the_shipped_config_becomes_typed_settings_with_the_yaml_values(compose_
     ("+stage.finetune.max_step=5", r"stage.finetune has no key\(s\) max_step"),
     ("idm.train.batch_size=null", "idm.train.batch_size must be set"),
     ("data.height=tall", "data.height must be an int"),
-    ("target=everything", "target='everything' is not one of video, idm, all"),
+    ("target=everything", "target='everything' is not one of video, idm, progress, bc, all"),
     ("seed=-1", "seed must be a non-negative int"),
 ])
 def test_a_wrong_key_or_value_names_the_key(compose_config, override, message):

@@ -15,7 +15,6 @@ import torch
 from torch import Tensor, nn
 
 from vidar.errors import ConfigError
-from vidar.training.checks import require_finite_loss
 from vidar.training.frame_models import FrameModelModule
 
 NAME = "progress"
@@ -60,18 +59,13 @@ class ProgressModule(FrameModelModule):
     L1 loss, AdamW and a linear warm-up; validation logs `progress/val_l1`."""
 
     what = "progress model"
+    train_metric = "progress/train_l1"
 
-    def _loss(self, batch: dict[str, Tensor]) -> Tensor:
+    def loss(self, batch: dict[str, Tensor]) -> Tensor:
         return (self.model(batch["frame"]) - batch["progress"].float()).abs().mean()
 
-    def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
-        loss = self._loss(batch)
-        require_finite_loss(loss, self.global_step, "progress model")
-        self.log("progress/train_l1", loss, prog_bar=True)
-        return loss
-
     def validation_step(self, batch: dict[str, Tensor], batch_idx: int, dataloader_idx: int = 0) -> None:
-        self.log("progress/val_l1", self._loss(batch), add_dataloader_idx=False)
+        self.log("progress/val_l1", self.loss(batch), add_dataloader_idx=False)
 
 
 

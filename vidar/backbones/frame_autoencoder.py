@@ -17,7 +17,6 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from vidar.errors import ConfigError
-from vidar.training.checks import require_finite_loss
 from vidar.training.frame_models import FrameModelModule
 
 NAME = "frame_autoencoder"
@@ -104,19 +103,16 @@ class FrameAutoencoderModule(FrameModelModule):
     of the raw latents' decoding, AdamW, linear warm-up; validation logs `autoencoder/val_psnr`."""
 
     what = "frame autoencoder"
+    train_metric = "autoencoder/train_loss"
 
-    def _reconstruction(self, frames: Tensor) -> tuple[Tensor, Tensor]:
-        raw = self.model.raw_latents(frames)
-        return raw, self.model.decoder(raw)
-
-    def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
+    def loss(self, batch: dict[str, Tensor]) -> Tensor:
+        """L1 + MSE reconstruction; the latent statistics follow the batch (training only)."""
         frames = batch["frame"]
-        raw, out = self._reconstruction(frames)
-        loss = (out - frames).abs().mean() + F.mse_loss(out, frames)
-        require_finite_loss(loss, self.global_step, "frame autoencoder")
-        self.model.track(raw)
-        self.log("autoencoder/train_loss", loss, prog_bar=True)
-        return loss
+        raw = self.model.raw_latents(frames)
+        out = self.model.decoder(raw)
+        if self.training:
+            self.model.track(raw)
+        return (out - frames).abs().mean() + F.mse_loss(out, frames)
 
     def validation_step(self, batch: dict[str, Tensor], batch_idx: int, dataloader_idx: int = 0) -> None:
         frames = batch["frame"]

@@ -19,6 +19,7 @@ from vidar.embodiment import EmbodimentSpec, is_simulator
 from vidar.errors import ConfigError
 from vidar.runs import EMBODIMENT_RECORD
 from vidar.stages.autoencoder import FOLDER as AUTOENCODER, train_autoencoder
+from vidar.stages.bc import train_bc
 from vidar.stages.idm import train_idm
 from vidar.stages.progress import train_progress
 from vidar.stages.video import train_video
@@ -51,7 +52,7 @@ def for_embodiment(cfg: DictConfig, spec: EmbodimentSpec) -> None:
             raise ConfigError(f"idm.params.action_dim={params.action_dim} but the target embodiment {spec.name!r} has "
                               f"{spec.action_dim} actions ({', '.join(spec.action_names[:4])}, ...); leave "
                               "idm.params.action_dim=null to take the target's")
-        if spec.action_dim < 1 and cfg.target in ("idm", "all"):
+        if spec.action_dim < 1 and cfg.target in ("idm", "bc", "all"):
             raise ConfigError(f"the target data ({cfg.data.root}) stores no actions, so no IDM can learn them; train "
                               "the video model only (target=video), or point data.root at episodes with actions")
         if is_simulator(spec):
@@ -141,6 +142,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         OmegaConf.save(cfg, run_dir / RUN_CONFIG, resolve=False)
         write_json(run_dir / EMBODIMENT_RECORD, spec.to_dict())
     summary: dict[str, Any] = {"target": run.target, "run_dir": str(run_dir)}
+    if run.target == "bc":
+        summary["bc"] = train_bc(run, run_dir, spec).as_dict()
     if run.target in ("idm", "all"):  # first: the video stages' simulator evaluation decodes with this IDM
         r = train_idm(run, run_dir, spec)
         summary["idm"] = r.as_dict()

@@ -303,7 +303,9 @@ class ClipDataset(Dataset):
 
 class FrameDataset(Dataset):
     """Every `stride`-th aggregated frame of every episode with its action, for inverse dynamics, and its
-    `progress` through the episode (t / (T - 1), for the progress model).
+    `progress` through the episode (t / (T - 1), for the progress model). With `action_chunk` = C > 0 each
+    item also holds the C stored actions from its step on (`actions` [C, A], the last one repeated past the
+    episode's end, `actions_valid` [C] False there), for a policy that predicts action chunks (`bc`).
 
     Each item reads its one frame from the file unless `episode_cache_mb` > 0 (as for ClipDataset).
     """
@@ -317,9 +319,12 @@ class FrameDataset(Dataset):
         stride: int = 1,
         cache: bool | None = None,
         episode_cache_mb: float = 0.0,
+        action_chunk: int = 0,
     ) -> None:
         if stride < 1:
             raise DataError(f"frame stride must be >= 1, got {stride}; fix the IDM data stride")
+        self.action_chunk = int(action_chunk)
+        self._actions: dict[int, np.ndarray] = {}
         budget = episode_cache_bytes(episode_cache_mb, cache)
         self.store = _EpisodeStore(episodes, height, width, "", embodiment, budget)
         for episode, meta in zip(self.store.episodes, self.store.meta):
@@ -343,9 +348,16 @@ class FrameDataset(Dataset):
         episode_idx, t = self.items[index]
         frames, action, qpos, _ = self.store.load(episode_idx, np.array([t]))
         steps = self.store.meta[episode_idx]["num_steps"]
-        return {
+        item = {
             "frame": to_model_range(frames[0]),
             "progress": torch.tensor(t / max(steps - 1, 1), dtype=torch.float32),
             "action": torch.from_numpy(np.ascontiguousarray(action[0])),
             "qpos": torch.from_numpy(np.ascontiguousarray(qpos[0])),
         }
+        if self.action_chunk > 0:
+            if episode_idx not in self._actions:  # the episode's actions, read once without a frame
+                self._actions[episode_idx] = self.store.episodes[episode_idx].actions()
+            rows = np.arange(t, t + self.action_chunk)
+            item["actions"] = torch.from_numpy(np.ascontiguousarray(self._actions[episode_idx][np.minimum(rows, steps - 1)]))
+            item["actions_valid"] = torch.from_numpy(rows < steps)
+        return item

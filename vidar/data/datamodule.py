@@ -204,9 +204,11 @@ class FrameDataModule(_SourcesDataModule):
         eval_sources: Mapping[str, Mapping[str, Any]] | None = None,
         episode_cache_mb: float = 0.0,
         val_train_episodes: int = 0,
+        action_chunk: int = 0,
     ) -> None:
         super().__init__(sources, batch_size, num_workers, val_episodes, seed, episode_cache_mb, embodiment)
         self.height, self.width, self.stride = height, width, stride
+        self.action_chunk = int(action_chunk)
         self.val_train_episodes = int(val_train_episodes)
         self.train_check: Dataset | None = None
         self.augment = FrameAugment.from_config(augment, embodiment)
@@ -224,7 +226,7 @@ class FrameDataModule(_SourcesDataModule):
     def _build(self, episodes: list[EpisodeRef], source: dict[str, Any], train: bool) -> Dataset:
         """Every `stride`-th frame of the episodes; training items pass through `augment` ({color_jitter, flip})."""
         dataset = FrameDataset(episodes, self.height, self.width, embodiment=self.embodiment, stride=self.stride,
-                               episode_cache_mb=self.episode_cache_mb)
+                               episode_cache_mb=self.episode_cache_mb, action_chunk=self.action_chunk)
         return AugmentedDataset(dataset, self.augment) if train and self.augment is not None else dataset
 
     def setup(self, stage: str | None = None) -> None:
@@ -269,15 +271,24 @@ class FrameDataModule(_SourcesDataModule):
 
     def train_actions(self) -> Tensor:
         """All training actions float32 [N, action_dim], in item order, read without decoding a frame."""
+        return self._train_signal(1, "actions")
+
+    def train_states(self) -> Tensor:
+        """All training joint states (qpos) float32 [N, state_dim], in item order, read without decoding a frame."""
+        return self._train_signal(0, "states")
+
+    def _train_signal(self, which: int, what: str) -> Tensor:
+        """One of read_signals' (qpos, action) of every training item."""
         self.setup("fit")
         parts = []
         for dataset in self.train_sets:
             store = getattr(dataset, "dataset", dataset).store  # AugmentedDataset wraps the plain one
-            actions = torch.cat([torch.from_numpy(e.actions()[:: self.stride]) for e in store.episodes])
-            if actions.shape[0] != len(dataset):
+            values = torch.cat([torch.from_numpy(e.read_signals(slice(None))[which][:: self.stride])
+                                for e in store.episodes])
+            if values.shape[0] != len(dataset):
                 raise DataError(
-                    f"the training episodes hold {actions.shape[0]} actions but {len(dataset)} frames; "
+                    f"the training episodes hold {values.shape[0]} {what} but {len(dataset)} frames; "
                     "a file changed while training started, restart the run"
                 )
-            parts.append(actions)
+            parts.append(values)
         return torch.cat(parts)

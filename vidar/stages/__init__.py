@@ -168,6 +168,10 @@ class FrameStage(ABC):
     def build_module(self, model: torch.nn.Module) -> L.LightningModule:
         """The LightningModule that trains `model`."""
 
+    def frame_options(self) -> dict[str, Any]:
+        """More FrameDataModule arguments (e.g. `action_chunk`); none by default."""
+        return {}
+
     @property
     def identity(self) -> dict[str, str]:
         return self.model.identity
@@ -190,6 +194,7 @@ class FrameStage(ABC):
             [target_source(run.data)], height=run.clips.height, width=run.clips.width, batch_size=s.batch_size,
             num_workers=run.clips.num_workers, val_episodes=run.clips.val_episodes, stride=s.stride, seed=run.seed,
             embodiment=self.spec, augment=s.augment, episode_cache_mb=run.clips.episode_cache_mb,
+            **self.frame_options(),
         )
 
     def trainer(self, folder: Path) -> L.Trainer:

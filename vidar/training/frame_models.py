@@ -8,18 +8,21 @@ from collections.abc import Callable
 from pathlib import Path
 
 import lightning as L
-from torch import nn
+from torch import Tensor, nn
 
 from vidar.checkpoints import load_weights, stored_identity
 from vidar.errors import ConfigError
+from vidar.training.checks import require_finite_loss
 from vidar.training.schedules import adamw_with_warmup
 
 
 class FrameModelModule(L.LightningModule):
-    """Trains `model` (which has an `identity`) with AdamW and a linear warm-up; subclasses define the steps."""
+    """Trains `model` (which has an `identity`) with AdamW and a linear warm-up on the batches' `loss`, logged as
+    `train_metric`; subclasses define `loss` and their validation."""
 
     what = "model"
     """The model's name in messages."""
+    train_metric = "train_loss"
 
     def __init__(self, model: nn.Module, lr: float, warmup_steps: int, weight_decay: float) -> None:
         super().__init__()
@@ -27,6 +30,16 @@ class FrameModelModule(L.LightningModule):
             raise ConfigError(f"the {self.what}'s lr must be positive, got {lr}")
         self.model = model
         self.lr, self.warmup_steps, self.weight_decay = float(lr), int(warmup_steps), float(weight_decay)
+
+    def loss(self, batch: dict[str, Tensor]) -> Tensor:
+        """The training loss of one batch."""
+        raise NotImplementedError
+
+    def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
+        loss = self.loss(batch)
+        require_finite_loss(loss, self.global_step, self.what)
+        self.log(self.train_metric, loss, prog_bar=True)
+        return loss
 
     def configure_optimizers(self):
         return adamw_with_warmup(self.model.parameters(), self.lr, self.warmup_steps, self.weight_decay)

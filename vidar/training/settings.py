@@ -19,7 +19,7 @@ from vidar.errors import ConfigError
 from vidar.nodes import plain
 from vidar.typed import as_mapping, typed, typed_value
 
-TARGETS = ("video", "idm", "progress", "all")
+TARGETS = ("video", "idm", "progress", "bc", "all")
 STAGE_DATA = ("target", "mixture")
 
 
@@ -96,13 +96,12 @@ class IDMTrainSettings:
 
 
 @dataclass(frozen=True)
-class ProgressTrainSettings:
-    """How the progress reranker's model trains (`reranker.train` of conf/reranker/progress.yaml)."""
+class FrameTraining:
+    """How a small model trains on the target's single frames (the progress, autoencoder and bc stages)."""
 
     max_steps: int
     batch_size: int
     stride: int
-    width: int
     lr: float
     warmup_steps: int
     weight_decay: float
@@ -110,20 +109,31 @@ class ProgressTrainSettings:
 
 
 @dataclass(frozen=True)
-class AutoencoderTrainSettings:
+class ProgressTrainSettings(FrameTraining):
+    """How the progress reranker's model trains (`reranker.train` of conf/reranker/progress.yaml)."""
+
+    width: int
+
+
+@dataclass(frozen=True)
+class AutoencoderTrainSettings(FrameTraining):
     """The frame autoencoder a latent backbone needs (`backbone.autoencoder` of conf/backbone/latent_dit.yaml),
     trained by the run's autoencoder stage when `backbone.pretrained` is null."""
 
     width: int
     latent_channels: int
     levels: int
-    max_steps: int
-    batch_size: int
-    stride: int
-    lr: float
-    warmup_steps: int
-    weight_decay: float
-    augment: dict[str, Any] | None
+
+
+@dataclass(frozen=True)
+class BCTrainSettings(FrameTraining):
+    """The direct visuomotor baseline (`bc` in conf/train.yaml): its model's size and how it trains."""
+
+    chunk: int
+    dim: int
+    heads: int
+    layers: int
+    width: int
 
 
 @dataclass(frozen=True)
@@ -142,6 +152,7 @@ class TrainSettings:
     """The progress stage's settings when the run's reranker is `progress` (its model is part of the run)."""
     autoencoder: AutoencoderTrainSettings | None
     """The autoencoder stage's settings when the backbone has an `autoencoder` node and no `pretrained` one."""
+    bc: BCTrainSettings
     backbone: DictConfig
     idm: DictConfig
     data: DictConfig
@@ -173,6 +184,7 @@ class TrainSettings:
             idm_train=typed(IDMTrainSettings, as_mapping(cfg.idm.get("train")), "idm.train"),
             progress=progress,
             autoencoder=autoencoder_settings(cfg.backbone),
+            bc=typed(BCTrainSettings, as_mapping(cfg.get("bc")), "bc"),
             backbone=cfg.backbone, idm=cfg.idm, data=cfg.data,
             runner=OmegaConf.create({key: plain(cfg.get(key)) for key in ("trainer", "callbacks", "logger")}),
         )

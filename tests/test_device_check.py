@@ -1,0 +1,23 @@
+"""bench/device_check.py, the accelerator check, run at tiny size on CPU so it is known to work before a GPU is lent."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_the_device_check_runs_every_part_and_writes_its_figures(tmp_path):
+    spec = importlib.util.spec_from_file_location("device_check", ROOT / "bench" / "device_check.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    report = module.main(["--tiny", "--out", str(tmp_path / "check.json")])
+    assert json.loads((tmp_path / "check.json").read_text()) == json.loads(json.dumps(report))
+    for precision in ("fp32", "bf16"):
+        assert report["recipe_training"][precision]["s_per_step"] > 0
+    assert report["recipe_sampling"]["k3_s"] > 0 and report["recipe_sampling"]["k1_s"] > 0
+    mfu = report["wan22_train_mfu"]
+    assert mfu["blocks"] == 2 and mfu["tflop_per_step"] > 0 and 0 < mfu["mfu"]
+    assert report["wan22_sampling"]["blocks"] == 2 and report["wan22_sampling"]["k3_over_k1"] > 0
