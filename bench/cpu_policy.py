@@ -1,0 +1,112 @@
+"""Issue 24's comparison: the recipe's policy at K = 1 and at K = 4 under each reranker, and the bc baseline, on
+the same unseen seeds, with paired differences against K = 1.
+
+Rows (transfer_cube, clean, `--episodes` seeds from `--seed` on; each one plain `python -m vidar eval ...`
+command, printed before it runs, into OUT/<row>; a row whose results.json exists is reused, so an
+interrupted comparison resumes):
+- vidar_k1: pi = I o G with one candidate (no test-time scaling);
+- vidar_k4_<reranker>: four candidates ranked by each of `--rerankers` (progress, heuristic, random, ...);
+- bc: the direct visuomotor baseline of `--bc-run` (a `train target=bc` run), when given.
+The Vidar rows plan open loop with 10 UniPC steps, as the recipe's own evaluation does. For each row the
+table gives success, the reward-stage rates, and the paired difference in success and in the highest reward
+stage reached against vidar_k1 on the same seeds, with a 95% bootstrap interval over the seeds (2,000
+resamples): an interval that excludes 0 is a difference beyond the noise of that many episodes.
+
+Run: python bench/cpu_policy.py --run RUN --out DIR [--episodes 20] [--rerankers progress,heuristic,random]
+     [--bc-run RUN2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+VIDAR = ["policy=vidar", "policy.mode=open_loop", "policy.sampler=unipc", "policy.steps=10"]
+
+
+def rows(args: argparse.Namespace) -> dict[str, list[str]]:
+    """Row name -> the eval overrides that make it."""
+    table = {"vidar_k1": [*VIDAR, f"policy.run={args.run}", "policy.candidates=1", "reranker=none"]}
+    for name in args.rerankers.split(","):
+        table[f"vidar_k4_{name}"] = [*VIDAR, f"policy.run={args.run}", "policy.candidates=4", f"reranker={name}"]
+    if args.bc_run:
+        table["bc"] = ["policy=bc", f"policy.run={args.bc_run}"]
+    return table
+
+
+def run_row(name: str, overrides: list[str], args: argparse.Namespace) -> dict:
+    """The results of one row, evaluated unless OUT/<name>/results.json exists."""
+    out = Path(args.out) / name
+    results = out / "results.json"
+    if not results.is_file():
+        command = [sys.executable, "-m", "vidar", "eval", *overrides, "task=transfer_cube", "split=clean",
+                   f"episodes={args.episodes}", f"seed={args.seed}", "video_episodes=1", "progress=false",
+                   "stop_on_success=true", f"hydra.run.dir={out}"]
+        print("$ " + " ".join(shlex.quote(c) for c in command[1:]), flush=True)
+        subprocess.run(command, check=True, stdout=subprocess.DEVNULL)
+    return json.loads(results.read_text())
+
+
+def paired(a: np.ndarray, b: np.ndarray, resamples: int = 2000, seed: int = 0) -> tuple[float, float, float]:
+    """Mean of a - b over the same seeds and its 95% bootstrap interval."""
+    diff = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
+    rng = np.random.default_rng(seed)
+    means = diff[rng.integers(0, len(diff), size=(resamples, len(diff)))].mean(axis=1)
+    return float(diff.mean()), float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
+
+
+def by_seed(results: dict) -> dict[int, dict]:
+    return {int(e["seed"]): e for e in results["per_episode"]}
+
+
+def table(done: dict[str, dict]) -> str:
+    """The markdown table, with paired differences against vidar_k1."""
+    reference = by_seed(done["vidar_k1"])
+    lines = ["| row | episodes | success | reward stages 1-4 | success - K=1 (95% CI) | max stage - K=1 (95% CI) |",
+             "|---|---|---|---|---|---|"]
+    for name, results in done.items():
+        episodes = by_seed(results)
+        seeds = sorted(set(episodes) & set(reference))
+        stages = ", ".join(f"{v:.2f}" for v in results["stage_rates"].values())
+        cells = []
+        for key in ("success", "max_reward"):
+            if name == "vidar_k1" or not seeds:
+                cells.append("-")
+                continue
+            mean, low, high = paired(np.array([float(episodes[s][key]) for s in seeds]),
+                                     np.array([float(reference[s][key]) for s in seeds]))
+            cells.append(f"{mean:+.2f} ({low:+.2f}, {high:+.2f})")
+        lines.append(f"| {name} | {results['episodes']} | {results['success_rate']:.2f} | {stages} | {cells[0]} "
+                     f"| {cells[1]} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> str:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--run", required=True, help="a `train experiment=cpu_policy` run")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=100000)
+    parser.add_argument("--rerankers", default="progress,heuristic,random")
+    parser.add_argument("--bc-run", default=None)
+    parser.add_argument("--summarize", action="store_true", help="only tabulate the rows OUT already holds")
+    args = parser.parse_args(argv)
+    work = rows(args)
+    if args.summarize:
+        work = {n: o for n, o in work.items() if (Path(args.out) / n / "results.json").is_file()}
+    done = {name: run_row(name, overrides, args) for name, overrides in work.items()}
+    text = table(done)
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    (Path(args.out) / "cpu_policy_table.md").write_text(text + "\n")
+    print(text)
+    return text
+
+
+if __name__ == "__main__":
+    main()

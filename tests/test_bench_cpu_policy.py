@@ -1,0 +1,42 @@
+"""bench/cpu_policy.py's table: paired differences against K = 1 on the same seeds, with bootstrap intervals."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load():
+    spec = importlib.util.spec_from_file_location("cpu_policy", ROOT / "bench" / "cpu_policy.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def results(max_rewards: list[int]) -> dict:
+    rows = [{"seed": 100000 + i, "max_reward": m, "success": m == 4} for i, m in enumerate(max_rewards)]
+    return {"episodes": len(rows), "success_rate": sum(r["success"] for r in rows) / len(rows),
+            "stage_rates": {str(s): sum(m >= s for m in max_rewards) / len(rows) for s in range(1, 5)},
+            "per_episode": rows}
+
+
+def test_the_table_pairs_rows_by_seed_and_says_when_a_difference_is_beyond_the_noise(tmp_path):
+    bench = load()
+    mean, low, high = bench.paired([4] * 20, [1] * 20)
+    assert (mean, low, high) == (3.0, 3.0, 3.0)
+    mean, low, high = bench.paired([1, 0] * 10, [0, 1] * 10)
+    assert mean == 0.0 and low < 0 < high  # as often better as worse: no difference shown
+    for name, rewards in {"vidar_k1": [1, 0, 2, 0] * 5, "vidar_k4_progress": [4, 2, 4, 1] * 5,
+                          "vidar_k4_random": [0, 1, 2, 0] * 5}.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "results.json").write_text(json.dumps(results(rewards)))
+    text = bench.main(["--run", "RUN", "--out", str(tmp_path), "--rerankers", "progress,random,heuristic",
+                       "--summarize"])
+    lines = {line.split(" | ")[0].strip("| "): line for line in text.splitlines()[2:]}
+    assert set(lines) == {"vidar_k1", "vidar_k4_progress", "vidar_k4_random"}  # a row not run is left out
+    assert "| +0.50 (+0.25, +0.75) |" in lines["vidar_k4_progress"]  # success: 10 of 20 more, beyond the noise
+    assert "+2.00" in lines["vidar_k4_progress"].split(" | ")[-1]
+    assert (tmp_path / "cpu_policy_table.md").read_text().strip() == text
