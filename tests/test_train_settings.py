@@ -33,6 +33,7 @@ def test_the_shipped_config_becomes_typed_settings_with_the_yaml_values(compose_
     ("data.height=tall", "data.height must be an int"),
     ("target=everything", "target='everything' is not one of video, idm, progress, bc, all"),
     ("seed=-1", "seed must be a non-negative int"),
+    ("callbacks.checkpoint.every_n_train_steps=???", r"callbacks.checkpoint.every_n_train_steps must be set \(it is"),
 ])
 def test_a_wrong_key_or_value_names_the_key(compose_config, override, message):
     with pytest.raises(ConfigError, match=message):

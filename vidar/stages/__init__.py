@@ -4,8 +4,9 @@ A stage folder holds `checkpoints/last.ckpt` while it runs and `weights.safetens
 Running the same command again in the same run folder skips finished stages and resumes the
 unfinished one from its last checkpoint, at the same global step. `build_trainer` makes a stage's
 Lightning Trainer (its logger, callbacks and strategy); the files themselves are `vidar.checkpoints`'.
-A stage (`Stage`: the video stages of `vidar.stages.video`, the IDM's of `vidar.stages.idm`) builds its own
-module, data and trainer from the run's typed settings (`vidar.training.settings`).
+A stage (`Stage`: the video stages of `vidar.stages.video`, the IDM's of `vidar.stages.idm`, and the stages
+of small models learning from single frames, `FrameStage`: progress, autoencoder, bc) builds its own module,
+data and trainer from the run's typed settings (`vidar.training.settings`).
 """
 
 from __future__ import annotations

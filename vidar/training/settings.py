@@ -13,10 +13,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, MissingMandatoryValue, OmegaConf
 
 from vidar.errors import ConfigError
-from vidar.nodes import plain
 from vidar.typed import as_mapping, typed, typed_value
 
 TARGETS = ("video", "idm", "progress", "bc", "all")
@@ -186,8 +185,21 @@ class TrainSettings:
             autoencoder=autoencoder_settings(cfg.backbone),
             bc=typed(BCTrainSettings, as_mapping(cfg.get("bc")), "bc"),
             backbone=cfg.backbone, idm=cfg.idm, data=cfg.data,
-            runner=OmegaConf.create({key: plain(cfg.get(key)) for key in ("trainer", "callbacks", "logger")}),
+            runner=OmegaConf.create({key: resolved(cfg, key) for key in ("trainer", "callbacks", "logger")}),
         )
+
+
+def resolved(cfg: DictConfig, key: str) -> Any:
+    """cfg[key] as plain containers with every interpolation resolved; a mandatory value left unset (`???`) is a
+    ConfigError naming it."""
+    node = cfg.get(key)
+    if not OmegaConf.is_config(node):
+        return node
+    try:
+        return OmegaConf.to_container(node, resolve=True, throw_on_missing=True)
+    except MissingMandatoryValue as err:
+        raise ConfigError(f"{err.full_key} must be set (it is ??? in the config): give it on the command line, "
+                          f"{err.full_key}=...") from err
 
 
 def autoencoder_settings(backbone: DictConfig) -> AutoencoderTrainSettings | None:
