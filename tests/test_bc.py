@@ -49,3 +49,16 @@ def test_train_target_bc_learns_the_chunks_and_the_policy_acts_at_the_control_ra
     with pytest.raises(ConfigError, match="train one with `python -m vidar train target=bc"):
         build_policy({"name": "bc", "run": str(tmp_path / "no_bc")})
     assert torch.is_tensor(policy.model.action_norm.mean) and policy.model.action_norm.is_fitted
+
+
+def test_the_training_evaluation_judges_the_bc_module_as_its_policy():
+    from omegaconf import OmegaConf
+
+    from vidar.callbacks.aloha_eval import RunPolicyFactory
+    from vidar.policies.bc.model import ActionChunker, ActionChunkerModule
+
+    data = OmegaConf.create({"height": 24, "width": 32, "embodiment": "auto"})
+    module = ActionChunkerModule(ActionChunker(14, 14, fps=10.0, chunk=4, dim=16, heads=2, layers=1, width=4),
+                                 lr=1e-3, warmup_steps=0, weight_decay=0.0)
+    policy = RunPolicyFactory(data, policy={})(module)
+    assert isinstance(policy, BCPolicy) and policy.model is module.model and policy.execute_steps == 8

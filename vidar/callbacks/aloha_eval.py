@@ -53,7 +53,8 @@ class IDMReplayFactory:
 
 
 class RunPolicyFactory(IDMReplayFactory):
-    """IDM modules -> `replay`; video modules -> the Vidar policy over the live video model and a trained IDM.
+    """IDM modules -> `replay`; video modules -> the Vidar policy over the live video model and a trained IDM;
+    the bc baseline's module -> its own policy.
 
     The IDM comes from `idm_run` (a run folder), else from the run being trained (the `idm/` folder next to
     `video/`); with neither, the video model is not evaluated. `policy` holds the Vidar policy's settings
@@ -72,6 +73,14 @@ class RunPolicyFactory(IDMReplayFactory):
         from vidar.policies.vidar import from_parts
         from vidar.video.module import VideoDiffusionModule
 
+        from vidar.policies.bc.model import ActionChunkerModule
+
+        if isinstance(module, ActionChunkerModule):  # target=bc: the baseline judged like the IDM, on the same seeds
+            from vidar.embodiment import get_embodiment
+            from vidar.policies.bc import BCPolicy
+
+            return BCPolicy(module.model, self.data.height, self.data.width,
+                            embodiment=get_embodiment(self.kwargs["embodiment"]))
         if not isinstance(module, VideoDiffusionModule):
             return super().__call__(module)
         idm = self.idm(module)

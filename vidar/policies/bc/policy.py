@@ -27,7 +27,7 @@ class BCPolicy:
 
     def __init__(self, model: ActionChunker, height: int, width: int, embodiment: EmbodimentSpec,
                  execute_steps: int | None = None) -> None:
-        self.model, self.height, self.width, self.fps = model.eval(), int(height), int(width), model.fps
+        self.model, self.height, self.width, self.fps = model, int(height), int(width), model.fps
         self.embodiment = embodiment
         span = int(round((model.chunk - 1) * embodiment.control_hz / self.fps)) + 1
         self.execute_steps = int(execute_steps) if execute_steps else max(span // 2, 1)
@@ -56,6 +56,6 @@ def build(node: DictConfig) -> BCPolicy:
         raise ConfigError("policy=bc needs policy.run=RUN, a run trained with `python -m vidar train target=bc`")
     run = Path(str(node.run)).expanduser()
     cfg = read_config(run, "policy.run")
-    model = load_action_chunker(run / WEIGHTS).to(resolve_device(node.get("device")))
+    model = load_action_chunker(run / WEIGHTS).to(resolve_device(node.get("device"))).eval()
     spec = run_embodiment(run, cfg)
     return BCPolicy(model, cfg.data.height, cfg.data.width, embodiment=spec, execute_steps=node.get("execute_steps"))
