@@ -41,6 +41,17 @@ def test_a_run_loads_from_its_weights_and_while_it_trains_from_its_latest_checkp
         load_video(in_progress, device="cpu")
 
 
+def test_a_run_saved_before_newer_train_keys_existed_still_loads(tiny_run, tmp_path):
+    old = tmp_path / "old_run"
+    shutil.copytree(tiny_run, old)
+    cfg = OmegaConf.load(old / "config.yaml")
+    for key in ("bc", "reranker"):  # keys later versions of train added
+        cfg.pop(key, None)
+    OmegaConf.save(cfg, old / "config.yaml")
+    module, _ = load_video(old, device="cpu")
+    assert not module.training
+
+
 def test_a_run_training_under_deepspeed_loads_from_its_checkpoint_folder(tiny_run, tmp_path):
     """DeepSpeed's layout as Lightning writes it: last.ckpt/<tag>/mp_rank_00_model_states.pt with the module's
     weights and Lightning's own entries (global step, vidar's identity) beside them."""

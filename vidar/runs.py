@@ -18,7 +18,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from vidar import builders
 from vidar.errors import ConfigError
-from vidar.training.settings import Optim, TrainSettings, VideoSettings
+from vidar.training.settings import Optim, VideoSettings
+from vidar.typed import as_mapping, typed
 from vidar.checkpoints import (LAST, WEIGHTS, check_checkpoint, checkpoint_metadata, checkpoint_weights, load_weights,
                                read_run_config)
 
@@ -100,9 +101,10 @@ def load_video(run: str | Path, stage: str | None = None, device: str | torch.de
     run = Path(str(run)).expanduser()
     cfg = read_config(run, "run", pretrained)
     weights = video_stage_weights(run, cfg, stage)
-    settings = TrainSettings.from_config(cfg)
-    module = video_module(settings.video, settings.backbone_optim, settings.clips.fps,
-                          builders.build_backbone(cfg.backbone))
+    # only the keys the module needs: a run saved before vidar had other train keys (e.g. `bc`) still loads
+    video = typed(VideoSettings, as_mapping(cfg.video), "video")
+    optim = typed(Optim, as_mapping(cfg.backbone.get("optim")), "backbone.optim")
+    module = video_module(video, optim, cfg.data.fps, builders.build_backbone(cfg.backbone))
     load_into(module, weights, cfg.backbone)
     module.to(resolve_device(device))
     if dtype is not None:
