@@ -27,7 +27,8 @@ def test_items_carry_the_chunk_of_actions_that_follows_them(tmp_path):
 
 def test_train_target_bc_learns_the_chunks_and_the_policy_acts_at_the_control_rate(compose_config, tmp_path):
     overrides = ["target=bc", "trainer.max_steps=-1", "bc.max_steps=60", "bc.chunk=4", "bc.dim=32", "bc.heads=2",
-                 "bc.layers=1", "bc.width=8", "bc.batch_size=8", "bc.augment=null", "bc.warmup_steps=5", "bc.lr=2e-3", f"data.root={tmp_path / 'demos'}"]
+                 "bc.layers=1", "bc.width=8", "bc.batch_size=8", "bc.augment=null", "bc.warmup_steps=5", "bc.lr=2e-3",
+                 f"data.root={tmp_path / 'demos'}"]
     summary = train(compose_config(*overrides), tmp_path / "run")
     assert summary["bc"]["global_step"] == 60 and "idm" not in summary and "video" not in summary
     rows = (tmp_path / "run" / "bc" / "version_0" / "metrics.csv").read_text().splitlines()

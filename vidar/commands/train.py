@@ -31,7 +31,7 @@ log = logging.getLogger(__name__)
 def evaluations(run_dir: Path) -> list[dict[str, Any]]:
     """The latest simulator evaluation of each stage of a run (the callback's eval/step_*/results.json)."""
     found = []
-    for folder in [run_dir / "idm", *sorted((run_dir / "video").glob("*"))]:
+    for folder in [run_dir / "idm", run_dir / "bc", *sorted((run_dir / "video").glob("*"))]:
         latest = sorted(folder.glob("eval/step_*/results.json"))
         if latest:
             results = json.loads(latest[-1].read_text())

@@ -358,6 +358,7 @@ class FrameDataset(Dataset):
             if episode_idx not in self._actions:  # the episode's actions, read once without a frame
                 self._actions[episode_idx] = self.store.episodes[episode_idx].actions()
             rows = np.arange(t, t + self.action_chunk)
-            item["actions"] = torch.from_numpy(np.ascontiguousarray(self._actions[episode_idx][np.minimum(rows, steps - 1)]))
+            chunk = self._actions[episode_idx][np.minimum(rows, steps - 1)]
+            item["actions"] = torch.from_numpy(np.ascontiguousarray(chunk))
             item["actions_valid"] = torch.from_numpy(rows < steps)
         return item
