@@ -54,7 +54,7 @@ def test_unknown_task_or_split_is_a_config_error_listing_the_choices(compose_con
         evaluate(compose_config("task=nope", command="eval"), tmp_path)
     with pytest.raises(ConfigError, match="unknown split 'night'; choose one of: clean, unseen_background, randomized"):
         evaluate_policy(ScriptedPolicy(), "transfer_cube", split="night", episodes=1)
-    with pytest.raises(PluginError, match="unknown policy 'oracle'; available: remote, replay, scripted, vidar"):
+    with pytest.raises(PluginError, match="unknown policy 'oracle'; available: bc, remote, replay, scripted, vidar"):
         build_policy({"name": "oracle"})
     with pytest.raises(ConfigError, match="policy=replay needs policy.run"):
         build_policy(compose_config("policy=replay", command="eval").policy)
