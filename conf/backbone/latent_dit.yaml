@@ -18,11 +18,11 @@ optim:
   warmup_steps: 20
   weight_decay: 0.0
 autoencoder:                 # the autoencoder stage (when pretrained is null)
-  width: 32                  # channels of the first level (doubling per level)
+  width: 16                  # channels of the first level (doubling per level); 16 at batch 16: about 0.3 s a step on 2 CPU cores
   latent_channels: 8
   levels: 2                  # spatial compression 2**levels (72x64 -> 18x16)
-  max_steps: 1500
-  batch_size: 32
+  max_steps: 800
+  batch_size: 16
   stride: 1
   lr: 1.0e-3
   warmup_steps: 50
