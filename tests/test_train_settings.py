@@ -54,3 +54,13 @@ def test_train_stops_on_a_bad_key_before_collecting_anything(compose_config, tmp
         train(cfg, tmp_path / "run")
     assert not (tmp_path / "never").exists() and not (tmp_path / "run").exists()
     assert OmegaConf.select(cfg, "video.sample_steps") == "many"  # the config is read, never changed
+
+
+def test_options_on_a_callback_the_preset_lacks_are_an_error_before_collecting(compose_config, tmp_path):
+    # experiment=cpu_policy sets callbacks.aloha_eval options; callbacks=default has no aloha_eval to receive them
+    experiment = ("experiment=cpu_policy", "callbacks=default")
+    cfg = compose_config(*experiment, f"data.root={tmp_path / 'never'}", tiny=False)
+    with pytest.raises(ConfigError, match=r"callbacks.aloha_eval has no _target_.*callbacks.aloha_eval=null"):
+        train(cfg, tmp_path / "run")
+    assert not (tmp_path / "never").exists() and not (tmp_path / "run").exists()
+    TrainSettings.from_config(compose_config(*experiment, "callbacks.aloha_eval=null", tiny=False))

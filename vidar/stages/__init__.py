@@ -28,6 +28,7 @@ from vidar.checkpoints import IDENTITY_KEY, LAST, WEIGHTS, check_checkpoint, loa
 from vidar.errors import ConfigError
 from vidar.nodes import plain
 from vidar.training.distributed import build_strategy, sharded
+from vidar.training.settings import callback_nodes
 
 log = logging.getLogger(__name__)
 
@@ -115,9 +116,7 @@ def build_logger(runner: DictConfig, save_dir: Path):
 def build_callbacks(runner: DictConfig, checkpoint_dir: Path, ema_decay: float | None = None) -> list[L.Callback]:
     """The configured callbacks; the checkpoint callback writes into `checkpoint_dir`."""
     callbacks = []
-    for name, node in (runner.get("callbacks") or {}).items():
-        if node is None:
-            continue
+    for name, node in callback_nodes(runner).items():
         extra = {"dirpath": str(checkpoint_dir)} if name == "checkpoint" else {}
         callbacks.append(instantiate(node, **extra))
     if ema_decay:

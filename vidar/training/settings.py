@@ -185,8 +185,29 @@ class TrainSettings:
             autoencoder=autoencoder_settings(cfg.backbone),
             bc=typed(BCTrainSettings, as_mapping(cfg.get("bc")), "bc"),
             backbone=cfg.backbone, idm=cfg.idm, data=cfg.data,
-            runner=OmegaConf.create({key: resolved(cfg, key) for key in ("trainer", "callbacks", "logger")}),
+            runner=runner_nodes(cfg),
         )
+
+
+def runner_nodes(cfg: DictConfig) -> DictConfig:
+    """The resolved `trainer`, `callbacks` and `logger` nodes; a callback node without `_target_` (options set on
+    a callback that the chosen `callbacks` preset does not define) is a ConfigError naming it."""
+    runner = OmegaConf.create({key: resolved(cfg, key) for key in ("trainer", "callbacks", "logger")})
+    callback_nodes(runner)
+    return runner
+
+
+def callback_nodes(runner: DictConfig) -> dict[str, DictConfig]:
+    """`runner.callbacks` by name, the ones set to null left out; each must name its class in `_target_`."""
+    nodes = {name: node for name, node in (runner.get("callbacks") or {}).items() if node is not None}
+    for name, node in nodes.items():
+        if not OmegaConf.is_dict(node) or "_target_" not in node:
+            keys = sorted(node) if OmegaConf.is_dict(node) else node
+            raise ConfigError(
+                f"callbacks.{name} has no _target_ ({keys}): options were set on a callback that the chosen "
+                f"callbacks preset does not define; choose a preset that has it (callbacks=sim_eval has "
+                f"aloha_eval) or drop it with callbacks.{name}=null")
+    return nodes
 
 
 def resolved(cfg: DictConfig, key: str) -> Any:
