@@ -131,7 +131,8 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
     ensure_synthetic_dataset(tmp_path / "demos", episodes=3, num_steps=40)  # for the simulator's demonstrations
     with pytest.raises(ConfigError, match=r"data generate \(kind=synthetic\) has keys .* that its generator does not"):
         train(compose_config(*tiny, "experiment=cpu_policy", f"data.root={tmp_path / 'other'}",
-                             "data.generate.kind=synthetic", tiny=False), tmp_path / "other_run")
+                             "data.generate.kind=synthetic", "callbacks.aloha_eval=null", tiny=False),
+              tmp_path / "other_run")
     cfg = compose_config(*tiny, "experiment=cpu_policy", f"data.root={tmp_path / 'demos'}", "data.generate=null",
                          "callbacks.aloha_eval=null", "reranker.train.width=4", tiny=False)
     assert cfg.reranker.name == "progress" and list(cfg.stage) == ["finetune"] and cfg.data.fps == 5

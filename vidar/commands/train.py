@@ -125,17 +125,17 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     embodiment (`for_embodiment`), its settings are what the stages receive.
     """
     require_strategy(cfg.trainer.get("strategy"))
-    preflight(TrainSettings.from_config(cfg))  # before any data is collected or any stage trains
+    checked = TrainSettings.from_config(cfg)
+    preflight(checked)  # before any data is collected or any stage trains
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     run_dir.mkdir(parents=True, exist_ok=True)
     spec = target_embodiment(cfg.data)  # collects the target's episodes first when they are missing
     for_embodiment(cfg, spec)
-    run = TrainSettings.from_config(cfg)
-    codec = run.autoencoder if run.target in ("video", "all") else None
+    codec = checked.autoencoder if checked.target in ("video", "all") else None
     if codec is not None:  # a latent backbone's codec trained by this run: its file is the backbone's `pretrained`
         with open_dict(cfg):
             cfg.backbone.pretrained = str((run_dir / AUTOENCODER / WEIGHTS).resolve())
-        run = TrainSettings.from_config(cfg)
+    run = TrainSettings.from_config(cfg)  # the settings of the config fitted to the embodiment and the run folder
     if needs_simulator(cfg):  # once the config fits the embodiment: a robot the simulator does not run needs none
         require_simulator()
     if rank_zero_only.rank == 0:  # written first, so a run still training can be generated from and evaluated

@@ -37,6 +37,7 @@ class ProgressReranker(Reranker):
                               "reranker.params.run=RUN (the Vidar policy gives its own run when neither is set)")
         self.path = Path(str(model)).expanduser() if model is not None else Path(str(run)).expanduser() / WEIGHTS
         self.model = load_progress_model(self.path)
+        self.device = torch.device("cpu")  # where the model's weights are; moved once to the candidates' device
         self.weights = check_weights(weights or {}, TERMS, "progress")
         self.batch = int(batch)
         self.plausibility = HeuristicReranker() if self.weights["plausible"] else None
@@ -45,7 +46,9 @@ class ProgressReranker(Reranker):
     def clip_progress(self, videos: torch.Tensor) -> torch.Tensor:
         """Progress [K, T] of every frame of videos [K, T, 3, H, W]."""
         frames = videos.flatten(0, 1).float()
-        self.model.to(frames.device)
+        if frames.device != self.device:
+            self.model.to(frames.device)
+            self.device = frames.device
         values = torch.cat([self.model(part) for part in frames.split(self.batch)])
         return values.view(videos.shape[:2])
 

@@ -4,6 +4,7 @@ their LightningModule's optimizer, and loading one back from a weights file that
 from __future__ import annotations
 
 import json
+from abc import ABC, abstractmethod
 from collections.abc import Callable
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from vidar.training.checks import require_finite_loss
 from vidar.training.schedules import adamw_with_warmup
 
 
-class FrameModelModule(L.LightningModule):
+class FrameModelModule(L.LightningModule, ABC):
     """Trains `model` (which has an `identity`) with AdamW and a linear warm-up on the batches' `loss`, logged as
     `train_metric`; subclasses define `loss` and their validation."""
 
@@ -31,9 +32,9 @@ class FrameModelModule(L.LightningModule):
         self.model = model
         self.lr, self.warmup_steps, self.weight_decay = float(lr), int(warmup_steps), float(weight_decay)
 
+    @abstractmethod
     def loss(self, batch: dict[str, Tensor]) -> Tensor:
         """The training loss of one batch."""
-        raise NotImplementedError
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         loss = self.loss(batch)
