@@ -6,14 +6,14 @@ command, printed before it runs, into OUT/<row>; a row whose results.json exists
 interrupted comparison resumes):
 - vidar_k1: pi = I o G with one candidate (no test-time scaling);
 - vidar_k4_<reranker>: four candidates ranked by each of `--rerankers` (progress, heuristic, random, ...);
-- bc: the direct visuomotor baseline of `--bc-run` (a `train target=bc` run), when given.
+- bc (or NAME): the direct visuomotor baseline of each `--bc-run [NAME=]RUN` (a `train target=bc` run).
 The Vidar rows plan open loop with 10 UniPC steps, as the recipe's own evaluation does. For each row the
 table gives success, the reward-stage rates, and the paired difference in success and in the highest reward
 stage reached against vidar_k1 on the same seeds, with a 95% bootstrap interval over the seeds (2,000
 resamples): an interval that excludes 0 is a difference beyond the noise of that many episodes.
 
 Run: python bench/cpu_policy.py --run RUN --out DIR [--episodes 20] [--rerankers progress,heuristic,random]
-     [--bc-run RUN2]
+     [--bc-run bc10=RUN2 --bc-run bc40=RUN3 ...]
 """
 
 from __future__ import annotations
@@ -35,8 +35,9 @@ def rows(args: argparse.Namespace) -> dict[str, list[str]]:
     table = {"vidar_k1": [*VIDAR, f"policy.run={args.run}", "policy.candidates=1", "reranker=none"]}
     for name in args.rerankers.split(","):
         table[f"vidar_k4_{name}"] = [*VIDAR, f"policy.run={args.run}", "policy.candidates=4", f"reranker={name}"]
-    if args.bc_run:
-        table["bc"] = ["policy=bc", f"policy.run={args.bc_run}"]
+    for entry in args.bc_run:
+        name, _, run = entry.rpartition("=")
+        table[name or "bc"] = ["policy=bc", f"policy.run={run}"]
     return table
 
 
@@ -94,7 +95,8 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--seed", type=int, default=100000)
     parser.add_argument("--rerankers", default="progress,heuristic,random")
-    parser.add_argument("--bc-run", default=None)
+    parser.add_argument("--bc-run", action="append", default=[], metavar="[NAME=]RUN",
+                        help="a `train target=bc` run evaluated as row NAME (default bc); repeat for several")
     parser.add_argument("--summarize", action="store_true", help="only tabulate the rows OUT already holds")
     args = parser.parse_args(argv)
     work = rows(args)

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -40,3 +43,28 @@ def test_the_table_pairs_rows_by_seed_and_says_when_a_difference_is_beyond_the_n
     assert "| +0.50 (+0.25, +0.75) |" in lines["vidar_k4_progress"]  # success: 10 of 20 more, beyond the noise
     assert "+2.00" in lines["vidar_k4_progress"].split(" | ")[-1]
     assert (tmp_path / "cpu_policy_table.md").read_text().strip() == text
+
+
+def test_bc_runs_become_named_rows():
+    import argparse
+
+    table = load().rows(argparse.Namespace(run="R", rerankers="progress", bc_run=["bc10=/runs/a", "/runs/b"]))
+    assert table["bc10"] == ["policy=bc", "policy.run=/runs/a"] and table["bc"] == ["policy=bc", "policy.run=/runs/b"]
+    assert list(table)[:2] == ["vidar_k1", "vidar_k4_progress"]
+
+
+def test_the_success_curve_puts_each_evaluation_at_its_training_minutes(tmp_path, monkeypatch):
+    spec = importlib.util.spec_from_file_location("success_curve", ROOT / "bench" / "success_curve.py")
+    curve = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "success_curve", curve)  # its dataclass looks its module up
+    spec.loader.exec_module(curve)
+    for name, rewards in {"early": [0, 1, 0, 1], "late": [4, 2, 4, 1]}.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "results.json").write_text(json.dumps(results(rewards)))
+    text = curve.main(["--point", f"K=1=30:{tmp_path / 'late'}", "--point", f"K=1=10:{tmp_path / 'early'}",
+                       "--out", str(tmp_path / "out")])
+    rows = text.splitlines()[2:]
+    assert rows[0].startswith("| K=1 | 10 | 4 | 0.00 | 0.50 |") and rows[1].startswith("| K=1 | 30 | 4 | 0.50 | 2.75 |")
+    assert (tmp_path / "out" / "success_curve.png").stat().st_size > 1000
+    with pytest.raises(SystemExit, match="SERIES=MINUTES:DIR"):
+        curve.parse_point("no-minutes")
