@@ -153,7 +153,7 @@ def test_policy_settings_take_their_defaults_from_the_yaml_and_refuse_unknown_ke
     assert settings.mode == shipped.mode and settings.candidates == shipped.candidates and settings.steps == 3
     assert settings.reranker == {"name": "heuristic"} and settings.idm_precision == "32"
     assert VidarSettings.from_node({"candidates": 1}).reranker is None  # K = 1 ranks nothing
-    with pytest.raises(ConfigError, match="no key\\(s\\) candidate; its keys are: name, run"):
+    with pytest.raises(ConfigError, match=r"no key\(s\) candidate; its keys are: name, run.*\(conf/policy/vidar.yaml\)"):
         VidarSettings.from_node({"candidate": 3, "reranker": {"name": "none"}})
     with pytest.raises(ConfigError, match="policy.candidates must be an int, got 'four'"):
         VidarSettings.from_node({"candidates": "four", "reranker": {"name": "none"}})

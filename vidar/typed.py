@@ -31,13 +31,15 @@ def as_mapping(node: Any) -> dict[str, Any]:
     return dict(value)
 
 
-def typed(cls: type[T], values: Mapping[str, Any], where: str, others: bool = False) -> T:
+def typed(cls: type[T], values: Mapping[str, Any], where: str, others: bool = False, source: str | None = None) -> T:
     """`cls` built from `values`, every field checked (see the module's docstring). With `others`, keys the class
-    does not have are left out rather than refused (a node whose other keys another part of vidar reads)."""
+    does not have are left out rather than refused (a node whose other keys another part of vidar reads).
+    `source` names the YAML file that documents the keys, for the error about an unknown one."""
     known = {f.name: f for f in fields(cls)}
     unknown = sorted(set(values) - set(known))
     if unknown and not others:
-        raise ConfigError(f"{where} has no key(s) {', '.join(unknown)}; its keys are: {', '.join(known)}")
+        documented = f" ({source})" if source else ""
+        raise ConfigError(f"{where} has no key(s) {', '.join(unknown)}; its keys are: {', '.join(known)}{documented}")
     missing = [name for name in known if name not in values]
     if missing:
         raise ConfigError(f"{where} lacks {', '.join(missing)}; set {'them' if len(missing) > 1 else 'it'} in its "

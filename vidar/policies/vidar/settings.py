@@ -8,7 +8,7 @@ than a plan an hour later.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
@@ -53,17 +53,13 @@ class VidarSettings:
         """The settings a policy node gives, completed from the shipped defaults and checked."""
         given = as_mapping(node)
         defaults = OmegaConf.to_container(shipped_config(*SHIPPED), resolve=False)
-        unknown = sorted(set(given) - {f.name for f in fields(cls)})
-        if unknown:
-            raise ConfigError(f"policy=vidar has no key(s) {', '.join(unknown)}; its keys are: "
-                              f"{', '.join(f.name for f in fields(cls))} (conf/policy/vidar.yaml)")
         values = {**defaults, **given}
         if "reranker" not in given:  # the shipped default is the command's `reranker` group: ${reranker}
             if typed_value("policy.candidates", values.get("candidates"), "int") != 1:
                 raise ConfigError("policy=vidar with K > 1 candidates needs policy.reranker (a node with `name`, e.g. "
                                   "{name: heuristic}; the commands set it from their reranker= group), or candidates=1")
             values["reranker"] = None  # K = 1: nothing to rank
-        return typed(cls, values, "policy")
+        return typed(cls, values, "policy", source="conf/policy/vidar.yaml")
 
     def check_mode(self) -> None:
         """A mode vidar knows (the policy checks its numbers itself)."""
