@@ -2,8 +2,8 @@
 the same unseen seeds, with paired differences against K = 1.
 
 Rows (transfer_cube, clean, `--episodes` seeds from `--seed` on; each one plain `python -m vidar eval ...`
-command, printed before it runs, into OUT/<row>; a row whose results.json exists is reused, so an
-interrupted comparison resumes):
+command, printed before it runs, into OUT/<row>; a row whose results.json holds all `--episodes` episodes is
+reused, and one with fewer is run again, which resumes its evaluation from its episodes.jsonl):
 - vidar_k1: pi = I o G with one candidate (no test-time scaling);
 - vidar_k4_<reranker>: four candidates ranked by each of `--rerankers` (progress, heuristic, random, ...);
 - bc (or NAME): the direct visuomotor baseline of each `--bc-run [NAME=]RUN` (a `train target=bc` run).
@@ -41,11 +41,16 @@ def rows(args: argparse.Namespace) -> dict[str, list[str]]:
     return table
 
 
+def finished(results: Path, episodes: int) -> bool:
+    """Whether an evaluation's results.json holds all its episodes (eval rewrites it after every episode)."""
+    return results.is_file() and len(json.loads(results.read_text())["per_episode"]) >= episodes
+
+
 def run_row(name: str, overrides: list[str], args: argparse.Namespace) -> dict:
-    """The results of one row, evaluated unless OUT/<name>/results.json exists."""
+    """The results of one row, evaluated (or its evaluation resumed) unless OUT/<name>/results.json is finished."""
     out = Path(args.out) / name
     results = out / "results.json"
-    if not results.is_file():
+    if not finished(results, args.episodes):
         command = [sys.executable, "-m", "vidar", "eval", *overrides, "task=transfer_cube", "split=clean",
                    f"episodes={args.episodes}", f"seed={args.seed}", "video_episodes=1", "progress=false",
                    "stop_on_success=true", f"hydra.run.dir={out}"]
@@ -68,6 +73,9 @@ def by_seed(results: dict) -> dict[int, dict]:
 
 def table(done: dict[str, dict]) -> str:
     """The markdown table, with paired differences against vidar_k1."""
+    if "vidar_k1" not in done:
+        raise SystemExit("no vidar_k1 row (OUT/vidar_k1/results.json), which the others are paired against: run "
+                         "the comparison without --summarize, or give the --out that holds it")
     reference = by_seed(done["vidar_k1"])
     lines = ["| row | episodes | success | reward stages 1-4 | success - K=1 (95% CI) | max stage - K=1 (95% CI) |",
              "|---|---|---|---|---|---|"]

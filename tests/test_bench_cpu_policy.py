@@ -68,3 +68,20 @@ def test_the_success_curve_puts_each_evaluation_at_its_training_minutes(tmp_path
     assert (tmp_path / "out" / "success_curve.png").stat().st_size > 1000
     with pytest.raises(SystemExit, match="SERIES=MINUTES:DIR"):
         curve.parse_point("no-minutes")
+
+
+def test_a_row_with_fewer_episodes_than_asked_is_evaluated_again(tmp_path, monkeypatch):
+    import argparse
+
+    bench = load()
+    calls = []
+    monkeypatch.setattr(bench.subprocess, "run", lambda command, **kw: calls.append(command))
+    args = argparse.Namespace(out=str(tmp_path), episodes=4, seed=100000)
+    for name, rewards in {"done": [1, 0, 2, 0], "partial": [1, 0]}.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "results.json").write_text(json.dumps(results(rewards)))
+    assert bench.run_row("done", ["policy=bc"], args)["episodes"] == 4 and calls == []
+    bench.run_row("partial", ["policy=bc"], args)  # eval resumes it from its episodes.jsonl
+    assert len(calls) == 1 and f"hydra.run.dir={tmp_path / 'partial'}" in calls[0] and "episodes=4" in calls[0]
+    with pytest.raises(SystemExit, match="no vidar_k1 row"):
+        bench.main(["--run", "RUN", "--out", str(tmp_path / "empty"), "--rerankers", "progress", "--summarize"])
