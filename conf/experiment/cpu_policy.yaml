@@ -1,12 +1,14 @@
 # @package _global_
 # The whole policy from scratch on 2 CPU cores in one resumable command (issue 24): 24 clean transfer-cube
-# demonstrations collected, the ResNet IDM, the progress reranker's model and the tiny DiT trained on the
-# target only, then the Vidar policy (K = 4, progress reranker, open loop) evaluated on 10 unseen seeds:
+# demonstrations collected, the ResNet IDM, the progress reranker's model, a frame autoencoder and the tiny DiT
+# in its latent space (backbone=latent_dit) trained on the target only, then the Vidar policy (K = 4, progress
+# reranker, open loop) evaluated on 10 unseen seeds:
 #   python -m vidar train experiment=cpu_policy hydra.run.dir=RUN        # rerun the same line to resume
 # The run's other rows on the same seeds (docs/results/policy.md), RERANKER = none (K = 1), heuristic, random:
 #   python -m vidar eval policy=vidar policy.run=RUN policy.candidates=4 policy.mode=open_loop \
 #       policy.sampler=unipc policy.steps=10 reranker=RERANKER episodes=10 stop_on_success=true
 defaults:
+  - override /backbone: latent_dit   # 2.1 dB more imagined PSNR than the pixel DiT at 3,000 steps (docs/results/policy.md)
   - override /reranker: progress
   - override /callbacks: sim_eval
   - override /stage: [finetune]    # no pre-training: every minute goes to the target
