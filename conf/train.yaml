@@ -39,7 +39,7 @@ bc:                  # target=bc: the direct visuomotor baseline (vidar.policies
   heads: 4
   layers: 2
   width: 32          # the conv stem's first channels (frames -> a grid of tokens at 1/8 of the frame)
-  max_steps: 2000
+  max_steps: 10000   # 24 demos on 2 CPU cores: 15 min, 12/20 unseen seeds; 2,000 steps: 0/20 (docs/results/policy.md)
   batch_size: 16
   stride: 1
   lr: 5.0e-4
