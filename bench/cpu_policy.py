@@ -41,22 +41,25 @@ def rows(args: argparse.Namespace) -> dict[str, list[str]]:
     return table
 
 
-def finished(results: Path, episodes: int) -> bool:
-    """Whether an evaluation's results.json holds all its episodes (eval rewrites it after every episode)."""
-    return results.is_file() and len(json.loads(results.read_text())["per_episode"]) >= episodes
+def finished(results: Path, episodes: int) -> dict | None:
+    """An evaluation's results.json when it holds all its episodes (eval rewrites it after every episode)."""
+    done = json.loads(results.read_text()) if results.is_file() else None
+    return done if done is not None and len(done["per_episode"]) >= episodes else None
 
 
 def run_row(name: str, overrides: list[str], args: argparse.Namespace) -> dict:
     """The results of one row, evaluated (or its evaluation resumed) unless OUT/<name>/results.json is finished."""
     out = Path(args.out) / name
     results = out / "results.json"
-    if not finished(results, args.episodes):
+    done = finished(results, args.episodes)
+    if done is None:
         command = [sys.executable, "-m", "vidar", "eval", *overrides, "task=transfer_cube", "split=clean",
                    f"episodes={args.episodes}", f"seed={args.seed}", "video_episodes=1", "progress=false",
                    "stop_on_success=true", f"hydra.run.dir={out}"]
         print("$ " + " ".join(shlex.quote(c) for c in command[1:]), flush=True)
         subprocess.run(command, check=True, stdout=subprocess.DEVNULL)
-    return json.loads(results.read_text())
+        done = json.loads(results.read_text())
+    return done
 
 
 def paired(a: np.ndarray, b: np.ndarray, resamples: int = 2000, seed: int = 0) -> tuple[float, float, float]:

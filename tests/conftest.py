@@ -30,6 +30,10 @@ TINY = [
     "backbone.params.dim=64", "backbone.params.depth=1", "backbone.params.heads=2", "backbone.params.patch_size=[1,4,4]",
     "backbone.params.text_dim=16", "backbone.params.text_layers=1",
 ]
+# The tiny DiT in a small frame autoencoder's latent space (backbone=latent_dit), 2x2 patches on its latents.
+LATENT = ["backbone=latent_dit", "backbone.params.dim=64", "backbone.params.depth=1", "backbone.params.heads=2",
+          "backbone.params.patch_size=[1,2,2]", "backbone.params.text_dim=16", "backbone.params.text_layers=1",
+          "backbone.autoencoder.width=8", "backbone.autoencoder.latent_channels=4", "backbone.autoencoder.batch_size=8"]
 
 
 @pytest.fixture(scope="session")

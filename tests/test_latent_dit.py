@@ -16,17 +16,13 @@ from vidar.runs import load_video
 from vidar.stages.video import encoding_cache
 from vidar.training.settings import TrainSettings
 
-LATENT = ["backbone=latent_dit", "backbone.params.dim=64", "backbone.params.depth=1", "backbone.params.heads=2",
-          "backbone.params.patch_size=[1,2,2]", "backbone.params.text_dim=16", "backbone.params.text_layers=1",
-          "backbone.autoencoder.width=8", "backbone.autoencoder.latent_channels=4", "backbone.autoencoder.batch_size=8"]
-
 
 def test_the_autoencoder_stage_trains_then_the_dit_trains_on_its_cached_latents(compose_config, tmp_path):
+    from conftest import LATENT, TINY_DATA
+
     overrides = [*LATENT, "target=video", "stage=[finetune]", "trainer.max_steps=-1", "stage.finetune.max_steps=4",
                  "backbone.autoencoder.max_steps=60", f"video.encoding_cache_dir={tmp_path / 'cache'}",
                  f"data.root={tmp_path / 'demos'}", "data.generate.num_steps=30"]
-    from conftest import TINY_DATA
-
     overrides = [*TINY_DATA, *overrides]
     summary = train(compose_config(*overrides, tiny=False), tmp_path / "run")
     assert summary["autoencoder"]["global_step"] == 60 and summary["video"][0]["global_step"] == 4

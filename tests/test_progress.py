@@ -125,18 +125,16 @@ def test_the_random_pick_is_seeded_and_uses_every_index():
 
 
 def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(compose_config, tmp_path):
-    from conftest import TINY
+    from conftest import LATENT, TINY_DATA
 
-    # the experiment has no pre-training mixture; its latent_dit has 2x2 patches on the autoencoder's latents
-    tiny = [o for o in TINY if not o.startswith(("data.mixture", "backbone.params.patch_size"))]
+    # the experiment has no pre-training mixture and chooses latent_dit itself
+    tiny = [o for o in [*TINY_DATA, *LATENT] if not o.startswith(("data.mixture", "backbone="))]
     ensure_synthetic_dataset(tmp_path / "demos", episodes=3, num_steps=40)  # for the simulator's demonstrations
     with pytest.raises(ConfigError, match=r"data generate \(kind=synthetic\) has keys .* that its generator does not"):
         train(compose_config(*tiny, "experiment=cpu_policy", f"data.root={tmp_path / 'other'}",
                              "data.generate.kind=synthetic", "callbacks.aloha_eval=null", tiny=False),
               tmp_path / "other_run")
-    codec = ["backbone.params.patch_size=[1,2,2]", "backbone.autoencoder.width=8", "backbone.autoencoder.latent_channels=4",
-             "backbone.autoencoder.batch_size=4", "backbone.autoencoder.max_steps=2"]
-    cfg = compose_config(*tiny, *codec, "experiment=cpu_policy", f"data.root={tmp_path / 'demos'}", "data.generate=null",
+    cfg = compose_config(*tiny, "backbone.autoencoder.max_steps=2", "experiment=cpu_policy", f"data.root={tmp_path / 'demos'}", "data.generate=null",
                          "callbacks.aloha_eval=null", "reranker.train.width=4", tiny=False)
     assert cfg.reranker.name == "progress" and list(cfg.stage) == ["finetune"] and cfg.data.fps == 5
     assert cfg.backbone.name == "latent_dit"
