@@ -6,14 +6,18 @@ command, printed before it runs, into OUT/<row>; a row whose results.json holds 
 reused, and one with fewer is run again, which resumes its evaluation from its episodes.jsonl):
 - vidar_k1: pi = I o G with one candidate (no test-time scaling);
 - vidar_k4_<reranker>: four candidates ranked by each of `--rerankers` (progress, heuristic, random, ...);
+- <vidar row>_replan<N>: each of those receding-horizon instead, planning again after N executed frames, for
+  each N of `--replan`, and <vidar row>_steps<S>, sampling with S UniPC steps, for each S of `--steps`
+  (lever 5 of the issue);
 - bc (or NAME): the direct visuomotor baseline of each `--bc-run [NAME=]RUN` (a `train target=bc` run).
-The Vidar rows plan open loop with 10 UniPC steps, as the recipe's own evaluation does. For each row the
-table gives success, the reward-stage rates, and the paired difference in success and in the highest reward
-stage reached against vidar_k1 on the same seeds, with a 95% bootstrap interval over the seeds (2,000
-resamples): an interval that excludes 0 is a difference beyond the noise of that many episodes.
+The Vidar rows plan open loop (unless _replan<N>) with 10 UniPC steps (unless _steps<S>), as the recipe's own
+evaluation does. For each row the table gives success, the reward-stage rates, and the paired difference in
+success and in the highest reward stage reached against vidar_k1 on the same seeds, with a 95% bootstrap
+interval over the seeds (2,000 resamples): an interval that excludes 0 is a difference beyond the noise of
+that many episodes.
 
 Run: python bench/cpu_policy.py --run RUN --out DIR [--episodes 20] [--rerankers progress,heuristic,random]
-     [--bc-run bc10=RUN2 --bc-run bc40=RUN3 ...]
+     [--replan 2,4] [--steps 20] [--bc-run bc10=RUN2 --bc-run bc40=RUN3 ...]
 """
 
 from __future__ import annotations
@@ -27,14 +31,21 @@ from pathlib import Path
 
 import numpy as np
 
-VIDAR = ["policy=vidar", "policy.mode=open_loop", "policy.sampler=unipc", "policy.steps=10"]
+VIDAR = ["policy=vidar", "policy.sampler=unipc"]
 
 
 def rows(args: argparse.Namespace) -> dict[str, list[str]]:
     """Row name -> the eval overrides that make it."""
-    table = {"vidar_k1": [*VIDAR, f"policy.run={args.run}", "policy.candidates=1", "reranker=none"]}
-    for name in args.rerankers.split(","):
-        table[f"vidar_k4_{name}"] = [*VIDAR, f"policy.run={args.run}", "policy.candidates=4", f"reranker={name}"]
+    vidar = {"vidar_k1": [*VIDAR, f"policy.run={args.run}", "policy.candidates=1", "reranker=none"]}
+    for name in filter(None, args.rerankers.split(",")):
+        vidar[f"vidar_k4_{name}"] = [*VIDAR, f"policy.run={args.run}", "policy.candidates=4", f"reranker={name}"]
+    variants = {"": ["policy.mode=open_loop", "policy.steps=10"]}
+    for every in filter(None, args.replan.split(",")):
+        variants[f"_replan{int(every)}"] = ["policy.mode=receding_horizon", f"policy.replan_every={int(every)}",
+                                            "policy.steps=10"]
+    for steps in filter(None, args.steps.split(",")):
+        variants[f"_steps{int(steps)}"] = ["policy.mode=open_loop", f"policy.steps={int(steps)}"]
+    table = {name + suffix: [*overrides, *extra] for suffix, extra in variants.items() for name, overrides in vidar.items()}
     for entry in args.bc_run:
         name, _, run = entry.rpartition("=")
         table[name or "bc"] = ["policy=bc", f"policy.run={run}"]
@@ -106,6 +117,9 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--seed", type=int, default=100000)
     parser.add_argument("--rerankers", default="progress,heuristic,random")
+    parser.add_argument("--replan", default="", metavar="N,M",
+                        help="also every Vidar row receding-horizon, planning again after N executed frames")
+    parser.add_argument("--steps", default="", metavar="S,T", help="also every Vidar row with S sampling steps")
     parser.add_argument("--bc-run", action="append", default=[], metavar="[NAME=]RUN",
                         help="a `train target=bc` run evaluated as row NAME (default bc); repeat for several")
     parser.add_argument("--summarize", action="store_true", help="only tabulate the rows OUT already holds")
