@@ -170,6 +170,26 @@ def test_killed_training_resumes_from_its_checkpoint_at_the_same_step(cache_dir,
     assert stage["resumed_from_step"] == saved and stage["global_step"] == saved + 3
 
 
+def test_a_run_folder_moved_before_resuming_keeps_one_last_checkpoint_the_newest(compose_config, tmp_path):
+    """Lightning versions a last.ckpt it did not write itself (last-v1.ckpt) unless told not to; vidar resumes
+    from last.ckpt, so a moved run would resume twice from the step it had when it was moved."""
+    import shutil
+
+    def interrupted_at(steps: int, folder) -> None:
+        train(compose_config("target=video", "stage=[finetune]", "callbacks.checkpoint.every_n_train_steps=1",
+                             f"trainer.max_steps={steps}"), folder)
+        (folder / "video/finetune/weights.safetensors").unlink()  # as if the stage had been interrupted
+
+    interrupted_at(2, tmp_path / "here")
+    shutil.move(tmp_path / "here", tmp_path / "moved")
+    interrupted_at(4, tmp_path / "moved")
+    checkpoints = tmp_path / "moved/video/finetune/checkpoints"
+    assert sorted(p.name for p in checkpoints.iterdir()) == ["last.ckpt"]
+    assert checkpoint_step(checkpoints / "last.ckpt") == 4
+    interrupted_at(6, tmp_path / "moved")
+    assert json.loads((tmp_path / "moved/video/finetune/stage.json").read_text())["resumed_from_step"] == 4
+
+
 def test_tensorboard_logger_is_one_override_away(compose_config, tmp_path):
     train(compose_config("target=video", "stage=[finetune]", "logger=tensorboard"), tmp_path)
     assert list((tmp_path / "video/finetune").rglob("events.out.tfevents.*"))
