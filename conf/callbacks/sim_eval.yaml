@@ -24,7 +24,7 @@ aloha_eval:
       guidance_scale: null          # null: the run's video.guidance_scale
   task: transfer_cube
   split: clean
-  episodes: 2
+  episodes: 10                    # enough for a success rate to mean something (the default run: 6-7 min each)
   seed: 100000                    # far from collection seeds (0, 1, ...)
   camera_height: ${render.height}   # per-camera render size: the training episodes'
   camera_width: ${render.width}
