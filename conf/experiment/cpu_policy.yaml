@@ -16,7 +16,7 @@ defaults:
 target: all
 stage:
   finetune:
-    max_steps: 6000        # about 57 min of the latent DiT on 2 cores: K = 1 success 2/20 at 3,000 steps, 5/20 at 6,000
+    max_steps: 6000        # about 57 min of the latent DiT on 2 cores: K = 1 success 2/20 at 3,000 steps, 5/20 at 6,000, 2/20 at 9,000
 
 data:
   root: ${data.cache}/sim/cpu_policy/transfer_cube_clean
