@@ -45,7 +45,8 @@ def rows(args: argparse.Namespace) -> dict[str, list[str]]:
                                             "policy.steps=10"]
     for steps in filter(None, args.steps.split(",")):
         variants[f"_steps{int(steps)}"] = ["policy.mode=open_loop", f"policy.steps={int(steps)}"]
-    table = {name + suffix: [*overrides, *extra] for suffix, extra in variants.items() for name, overrides in vidar.items()}
+    table = {name + suffix: [*overrides, *extra]
+             for suffix, extra in variants.items() for name, overrides in vidar.items()}
     for entry in args.bc_run:
         name, _, run = entry.rpartition("=")
         table[name or "bc"] = ["policy=bc", f"policy.run={run}"]

@@ -4,4 +4,3 @@ checkpoint:
   every_n_train_steps: 50
   save_last: true
   save_top_k: 0
-  enable_version_counter: false   # one last.ckpt, overwritten, even in a moved run folder
