@@ -4,3 +4,4 @@ finetune:
   max_steps: 200     # paper: 12,000 (Wan2.2) / 2,000 (HunyuanVideo)
   lr: null
   warmup_steps: null
+  lr_decay: constant   # after the warm-up: constant (the paper's) | cosine (to 0 at max_steps)

@@ -4,3 +4,4 @@ pretrain:
   max_steps: 100     # paper: 10,000 at batch 128
   lr: null           # null: backbone.optim.lr
   warmup_steps: null # null: backbone.optim.warmup_steps
+  lr_decay: constant # after the warm-up: constant (the paper's) | cosine (to 0 at max_steps)

@@ -116,15 +116,17 @@ def build_logger(runner: DictConfig, save_dir: Path):
 def build_callbacks(runner: DictConfig, checkpoint_dir: Path, ema_decay: float | None = None) -> list[L.Callback]:
     """The configured callbacks; the checkpoint callback writes into `checkpoint_dir` and keeps one `last.ckpt`,
     overwritten at every save: the stage resumes from that file, and Lightning's version counter would write
-    `last-v1.ckpt` beside a last.ckpt it did not write itself (a moved run), leaving the older one to resume."""
-    callbacks = []
-    for name, node in callback_nodes(runner).items():
-        extra = {"dirpath": str(checkpoint_dir), "enable_version_counter": False} if name == "checkpoint" else {}
-        callbacks.append(instantiate(node, **extra))
+    `last-v1.ckpt` beside a last.ckpt it did not write itself (a moved run), leaving the older one to resume.
+    With `ema_decay`, Lightning's EMAWeightAveraging comes first, so that at the end of training it has copied
+    the averaged weights into the module before the other callbacks (the closing evaluation) see it."""
+    callbacks: list[L.Callback] = []
     if ema_decay:
         from lightning.pytorch.callbacks import EMAWeightAveraging
 
         callbacks.append(EMAWeightAveraging(decay=float(ema_decay)))
+    for name, node in callback_nodes(runner).items():
+        extra = {"dirpath": str(checkpoint_dir), "enable_version_counter": False} if name == "checkpoint" else {}
+        callbacks.append(instantiate(node, **extra))
     return callbacks
 
 

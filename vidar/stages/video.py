@@ -71,7 +71,7 @@ class VideoTraining:
     @cached_property
     def module(self) -> L.LightningModule:
         return video_module(self.run.video, self.stage.optim(self.run.backbone_optim), self.run.clips.fps,
-                            self.backbone, encoding_cache(self.run, self.backbone))
+                            self.backbone, encoding_cache(self.run, self.backbone), lr_decay=self.stage.lr_decay)
 
     @cached_property
     def datamodule(self) -> VideoDataModule:

@@ -28,11 +28,25 @@ def warmup_cosine(warmup_steps: int, total_steps: int | None) -> Callable[[int],
     return factor
 
 
+SCHEDULES = ("constant", "cosine")
+
+
+def warmup_then(decay: str, warmup_steps: int, total_steps: int | None) -> Callable[[int], float]:
+    """The multiplier after a linear warm-up: `constant`, or `cosine` decay to 0 at `total_steps`."""
+    if decay == "constant":
+        return warmup_constant(warmup_steps)
+    if decay == "cosine":
+        return warmup_cosine(warmup_steps, total_steps)
+    raise ValueError(f"unknown learning-rate decay {decay!r}; choose one of {', '.join(SCHEDULES)}")
+
+
 def adamw_with_warmup(parameters, lr: float, warmup_steps: int, weight_decay: float,
-                      betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> dict:
-    """Lightning's `configure_optimizers` answer for AdamW with a per-step linear warm-up, then a constant rate."""
+                      betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8,
+                      decay: str = "constant", total_steps: int | None = None) -> dict:
+    """Lightning's `configure_optimizers` answer for AdamW with a per-step linear warm-up, then a constant rate
+    (or, with decay="cosine", a cosine decay to 0 at `total_steps`)."""
     import torch
 
     optimizer = torch.optim.AdamW(parameters, lr=lr, betas=betas, eps=eps, weight_decay=weight_decay)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, warmup_constant(warmup_steps))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, warmup_then(decay, warmup_steps, total_steps))
     return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

@@ -74,6 +74,7 @@ class VideoStage:
     max_steps: int
     lr: float | None
     warmup_steps: int | None
+    lr_decay: str = field(metadata={"choices": ("constant", "cosine")})
 
     def optim(self, backbone: Optim) -> Optim:
         """The stage's optimizer: its own lr and warm-up where set, else the backbone's."""

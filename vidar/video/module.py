@@ -13,9 +13,10 @@ from torch import Tensor
 
 from vidar.atomic import write_json
 from vidar.backbones.base import Backbone, TextCondition
+from vidar.errors import ConfigError
 from vidar.training.checks import require_finite_loss
 from vidar.training.distributed import clip_gradients, sharded
-from vidar.training.schedules import adamw_with_warmup
+from vidar.training.schedules import SCHEDULES, adamw_with_warmup
 from vidar.video import flow
 from vidar.video.cache import EncodingCache
 from vidar.video.pipeline import VideoPipeline
@@ -38,6 +39,7 @@ class VideoDiffusionModule(L.LightningModule):
         lr: float = 2e-5,
         warmup_steps: int = 200,
         weight_decay: float = 0.1,
+        lr_decay: str = "constant",
         betas: Sequence[float] = (0.9, 0.999),
         eps: float = 1e-8,
         timestep_sampler: flow.TimestepKind = "logit_normal",
@@ -56,6 +58,8 @@ class VideoDiffusionModule(L.LightningModule):
     ):
         super().__init__()
         flow.sampler(sampler)  # an unknown name fails here, not at the first validation
+        if lr_decay not in SCHEDULES:
+            raise ConfigError(f"unknown lr_decay {lr_decay!r}; choose one of {', '.join(SCHEDULES)}")
         self.save_hyperparameters(ignore=["backbone", "encoding_cache"])
         self.backbone = backbone
         self.encoding_cache = encoding_cache
@@ -140,8 +144,11 @@ class VideoDiffusionModule(L.LightningModule):
 
     def configure_optimizers(self):
         hp = self.hparams
+        total = self.trainer.max_steps if self._trainer is not None and self.trainer.max_steps > 0 else None
+        if hp.lr_decay == "cosine" and total is None:
+            raise ConfigError("lr_decay=cosine decays to 0 at the stage's last step: set the stage's max_steps")
         return adamw_with_warmup(list(self.backbone.trainable_parameters()), hp.lr, hp.warmup_steps, hp.weight_decay,
-                                 betas=tuple(hp.betas), eps=hp.eps)
+                                 betas=tuple(hp.betas), eps=hp.eps, decay=hp.lr_decay, total_steps=total)
 
     # --- sampling ------------------------------------------------------------------------------
 
