@@ -59,6 +59,62 @@ def test_ema_decay_trains_with_an_averaged_copy(compose_config, tmp_path):
     assert any("EMAWeightAveraging" in key for key in checkpoint.get("callbacks", {}))
 
 
+@pytest.mark.parametrize("average_first", [True, False])
+def test_the_evaluation_judges_the_averaged_weights_the_stage_exports(average_first):
+    import lightning as L
+    from lightning.pytorch.callbacks import EMAWeightAveraging
+
+    from vidar.callbacks import AlohaEvalCallback
+
+    class Line(L.LightningModule):
+        def __init__(self):
+            super().__init__()
+            self.layer = torch.nn.Linear(1, 1)
+
+        def training_step(self, batch, _):
+            return ((self.layer(batch[0]) - 3.0) ** 2).mean()
+
+        def configure_optimizers(self):
+            return torch.optim.SGD(self.parameters(), lr=0.2)
+
+    seen, raw = {}, {}
+
+    def recorder(module):  # a policy factory that notes the weights it would judge and judges none
+        seen[module.trainer.global_step] = module.layer.bias.item()
+
+    class Raw(L.Callback):  # the module's own weights after each step's evaluation
+        def on_train_batch_end(self, trainer, pl_module, *_):
+            raw[trainer.global_step] = pl_module.layer.bias.item()
+
+    ema = EMAWeightAveraging(decay=0.5)
+    # build_callbacks puts the average first; a user's own list may not, and the closing evaluation holds either way
+    evaluation = AlohaEvalCallback(recorder, every_n_steps=2 if average_first else None)
+    callbacks = [ema, evaluation, Raw()] if average_first else [evaluation, ema, Raw()]
+    module = Line()
+    data = torch.utils.data.DataLoader(torch.utils.data.TensorDataset(torch.ones(8, 1)), batch_size=1)
+    L.Trainer(max_steps=5, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+              callbacks=callbacks).fit(module, data)
+    assert set(seen) == ({2, 4, 5} if average_first else {5})
+    if average_first:  # mid-training: the average, not the weights being trained
+        assert seen[2] != pytest.approx(raw[2]) and seen[4] != pytest.approx(raw[4])
+    assert seen[5] == pytest.approx(module.layer.bias.item())  # at the end: what the stage exports, the average
+    assert module.layer.bias.item() != pytest.approx(raw[5])
+
+
+def test_a_cosine_stage_ends_at_a_zero_learning_rate_and_a_constant_one_at_its_rate(compose_config, tmp_path):
+    rates = {}
+    for decay in ("constant", "cosine"):
+        cfg = compose_config("target=video", "stage=[finetune]", "trainer.max_steps=4", "stage.finetune.warmup_steps=1",
+                             f"stage.finetune.lr_decay={decay}", "callbacks.checkpoint.every_n_train_steps=1")
+        train(cfg, tmp_path / decay)
+        checkpoint = torch.load(tmp_path / decay / "video/finetune/checkpoints/last.ckpt", weights_only=True)
+        rates[decay] = checkpoint["lr_schedulers"][0]["_last_lr"][0]
+        lr = cfg.backbone.optim.lr
+    assert rates == {"constant": pytest.approx(lr), "cosine": pytest.approx(0.0, abs=1e-12)}
+    with pytest.raises(ConfigError, match=r"stage.finetune.lr_decay must be one of constant, cosine, got 'linear'"):
+        TrainSettings.from_config(compose_config("stage.finetune.lr_decay=linear"))
+
+
 def readme_commands() -> list[str]:
     readme = (ROOT / "README.md").read_text()
     quick_start = readme.split("## Quick start", 1)[1].split("\n## ", 1)[0]

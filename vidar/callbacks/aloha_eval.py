@@ -10,12 +10,14 @@ video model, with the IDM of the same run (trained first by `target=all`) or of 
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import lightning as L
 import torch
+from lightning.pytorch.callbacks import WeightAveraging
 
 from vidar import rendering
 from vidar import registry
@@ -104,6 +106,21 @@ def training_run(module: L.LightningModule) -> str | None:
     if module._trainer is None:
         return None
     return str(Path(module.trainer.default_root_dir).resolve().parents[1])
+
+
+@contextmanager
+def averaged_weights(trainer: L.Trainer, pl_module: L.LightningModule) -> Iterator[None]:
+    """The module holds the averaged weights of the trainer's WeightAveraging callbacks (video.ema_decay) inside,
+    its own weights after: the evaluation judges what the stage exports, before or after the average is copied
+    in at the end. The callbacks' own validation hooks do the swap (Lightning validates the average so)."""
+    averaging = [c for c in trainer.callbacks if isinstance(c, WeightAveraging)]
+    for callback in averaging:
+        callback.on_validation_epoch_start(trainer, pl_module)
+    try:
+        yield
+    finally:
+        for callback in reversed(averaging):
+            callback.on_validation_epoch_end(trainer, pl_module)
 
 
 def resolve_factory(factory: PolicyFactory | str) -> PolicyFactory:
@@ -211,6 +228,11 @@ class AlohaEvalCallback(L.Callback):
         return self.settings["episodes"] * self.episode_budget_s
 
     def _evaluate(self, trainer: L.Trainer, pl_module: L.LightningModule, epoch: int | None) -> dict[str, Any] | None:
+        with averaged_weights(trainer, pl_module):
+            return self._evaluate_module(trainer, pl_module, epoch)
+
+    def _evaluate_module(self, trainer: L.Trainer, pl_module: L.LightningModule,
+                         epoch: int | None) -> dict[str, Any] | None:
         epoch = trainer.current_epoch if epoch is None else epoch
         policy = self.policy_factory(pl_module)
         if policy is None:
