@@ -7,17 +7,18 @@ reused, and one with fewer is run again, which resumes its evaluation from its e
 - vidar_k1: pi = I o G with one candidate (no test-time scaling);
 - vidar_k4_<reranker>: four candidates ranked by each of `--rerankers` (progress, heuristic, random, ...);
 - <vidar row>_replan<N>: each of those receding-horizon instead, planning again after N executed frames, for
-  each N of `--replan`, and <vidar row>_steps<S>, sampling with S UniPC steps, for each S of `--steps`
-  (lever 5 of the issue);
+  each N of `--replan`, <vidar row>_steps<S>, sampling with S UniPC steps, for each S of `--steps`
+  (lever 5 of the issue), and <vidar row>_cfg<G>, sampling with classifier-free guidance scale G, for each G
+  of `--guidance` (1: no guidance, one network pass a step instead of two);
 - bc (or NAME): the direct visuomotor baseline of each `--bc-run [NAME=]RUN` (a `train target=bc` run).
-The Vidar rows plan open loop (unless _replan<N>) with 10 UniPC steps (unless _steps<S>), as the recipe's own
-evaluation does. For each row the table gives success, the reward-stage rates, and the paired difference in
+The Vidar rows plan open loop (unless _replan<N>) with 10 UniPC steps (unless _steps<S>) at the run's
+video.guidance_scale (unless _cfg<G>), as the recipe's own evaluation does. For each row the table gives success, the reward-stage rates, and the paired difference in
 success and in the highest reward stage reached against vidar_k1 on the same seeds, with a 95% bootstrap
 interval over the seeds (2,000 resamples): an interval that excludes 0 is a difference beyond the noise of
 that many episodes.
 
 Run: python bench/cpu_policy.py --run RUN --out DIR [--episodes 20] [--rerankers progress,heuristic,random]
-     [--replan 2,4] [--steps 20] [--bc-run bc10=RUN2 --bc-run bc40=RUN3 ...]
+     [--replan 2,4] [--steps 20] [--guidance 1,4] [--bc-run bc10=RUN2 --bc-run bc40=RUN3 ...]
 """
 
 from __future__ import annotations
@@ -45,6 +46,9 @@ def rows(args: argparse.Namespace) -> dict[str, list[str]]:
                                             "policy.steps=10"]
     for steps in filter(None, args.steps.split(",")):
         variants[f"_steps{int(steps)}"] = ["policy.mode=open_loop", f"policy.steps={int(steps)}"]
+    for scale in filter(None, args.guidance.split(",")):
+        variants[f"_cfg{float(scale):g}"] = ["policy.mode=open_loop", "policy.steps=10",
+                                             f"policy.guidance_scale={float(scale)}"]
     table = {name + suffix: [*overrides, *extra]
              for suffix, extra in variants.items() for name, overrides in vidar.items()}
     for entry in args.bc_run:
@@ -121,6 +125,8 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--replan", default="", metavar="N,M",
                         help="also every Vidar row receding-horizon, planning again after N executed frames")
     parser.add_argument("--steps", default="", metavar="S,T", help="also every Vidar row with S sampling steps")
+    parser.add_argument("--guidance", default="", metavar="G,H",
+                        help="also every Vidar row sampled with classifier-free guidance scale G (1: none)")
     parser.add_argument("--bc-run", action="append", default=[], metavar="[NAME=]RUN",
                         help="a `train target=bc` run evaluated as row NAME (default bc); repeat for several")
     parser.add_argument("--summarize", action="store_true", help="only tabulate the rows OUT already holds")

@@ -45,10 +45,10 @@ def test_the_table_pairs_rows_by_seed_and_says_when_a_difference_is_beyond_the_n
     assert (tmp_path / "cpu_policy_table.md").read_text().strip() == text
 
 
-def test_bc_runs_become_named_rows_and_each_replan_interval_or_step_count_a_copy_of_the_vidar_rows():
+def test_bc_runs_become_named_rows_and_each_replan_step_count_or_guidance_a_copy_of_the_vidar_rows():
     import argparse
 
-    table = load().rows(argparse.Namespace(run="R", rerankers="progress", replan="2,4", steps="20",
+    table = load().rows(argparse.Namespace(run="R", rerankers="progress", replan="2,4", steps="20", guidance="1,4.5",
                                            bc_run=["bc10=/runs/a", "/runs/b"]))
     assert table["bc10"] == ["policy=bc", "policy.run=/runs/a"] and table["bc"] == ["policy=bc", "policy.run=/runs/b"]
     assert list(table)[:2] == ["vidar_k1", "vidar_k4_progress"] and "policy.mode=open_loop" in table["vidar_k1"]
@@ -56,7 +56,10 @@ def test_bc_runs_become_named_rows_and_each_replan_interval_or_step_count_a_copy
     assert {"policy.mode=receding_horizon", "policy.replan_every=2", "policy.candidates=4", "reranker=progress"} <= set(replan)
     assert "policy.mode=open_loop" not in replan and "policy.replan_every=4" in table["vidar_k1_replan4"]
     assert {"policy.mode=open_loop", "policy.steps=20"} <= set(table["vidar_k1_steps20"])
-    assert set(load().rows(argparse.Namespace(run="R", rerankers="", replan="", steps="", bc_run=[]))) == {"vidar_k1"}
+    assert {"policy.guidance_scale=1.0", "policy.steps=10", "policy.candidates=1"} <= set(table["vidar_k1_cfg1"])
+    assert "policy.guidance_scale=4.5" in table["vidar_k4_progress_cfg4.5"]
+    assert set(load().rows(argparse.Namespace(run="R", rerankers="", replan="", steps="", guidance="",
+                                              bc_run=[]))) == {"vidar_k1"}
 
 
 def test_the_success_curve_puts_each_evaluation_at_its_training_minutes(tmp_path, monkeypatch):
