@@ -17,6 +17,7 @@ target: all
 stage:
   finetune:
     max_steps: 6000        # about 57 min of the latent DiT on 2 cores: K = 1 success 2/20 at 3,000 steps, 5/20 at 6,000, 2/20 at 9,000
+    # the backbone's constant rate, no EMA: with video.ema_decay=0.999 and lr_decay=cosine, K = 1 0/20 (docs/results/policy.md)
 
 data:
   root: ${data.cache}/sim/cpu_policy/transfer_cube_clean

@@ -16,6 +16,7 @@ from typing import Any
 from omegaconf import DictConfig, MissingMandatoryValue, OmegaConf
 
 from vidar.errors import ConfigError
+from vidar.training.schedules import SCHEDULES
 from vidar.typed import as_mapping, typed, typed_value
 
 TARGETS = ("video", "idm", "progress", "bc", "all")
@@ -74,7 +75,7 @@ class VideoStage:
     max_steps: int
     lr: float | None
     warmup_steps: int | None
-    lr_decay: str = field(metadata={"choices": ("constant", "cosine")})
+    lr_decay: str = field(metadata={"choices": SCHEDULES})
 
     def optim(self, backbone: Optim) -> Optim:
         """The stage's optimizer: its own lr and warm-up where set, else the backbone's."""
