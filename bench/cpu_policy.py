@@ -9,7 +9,9 @@ reused, and one with fewer is run again, which resumes its evaluation from its e
 - <vidar row>_replan<N>: each of those receding-horizon instead, planning again after N executed frames, for
   each N of `--replan`, <vidar row>_steps<S>, sampling with S UniPC steps, for each S of `--steps`
   (lever 5 of the issue), and <vidar row>_cfg<G>, sampling with classifier-free guidance scale G, for each G
-  of `--guidance` (1: no guidance, one network pass a step instead of two);
+  of `--guidance` (1: no guidance, one network pass a step instead of two), and <vidar row>_idm_<NAME>, the
+  frames decoded by the IDM of another run, for each `--idm-run NAME=RUN` (the IDM lever: the same video model,
+  another inverse dynamics model);
 - bc (or NAME): the direct visuomotor baseline of each `--bc-run [NAME=]RUN` (a `train target=bc` run).
 The Vidar rows plan open loop (unless _replan<N>) with 10 UniPC steps (unless _steps<S>) at the run's
 video.guidance_scale (unless _cfg<G>), as the recipe's own evaluation does. For each row the table gives success, the reward-stage rates, and the paired difference in
@@ -18,7 +20,8 @@ interval over the seeds (2,000 resamples): an interval that excludes 0 is a diff
 that many episodes.
 
 Run: python bench/cpu_policy.py --run RUN --out DIR [--episodes 20] [--rerankers progress,heuristic,random]
-     [--replan 2,4] [--steps 20] [--guidance 1,4] [--bc-run bc10=RUN2 --bc-run bc40=RUN3 ...]
+     [--replan 2,4] [--steps 20] [--guidance 1,4] [--idm-run r4k=IDM_RUN ...]
+     [--bc-run bc10=RUN2 --bc-run bc40=RUN3 ...]
 """
 
 from __future__ import annotations
@@ -49,6 +52,11 @@ def rows(args: argparse.Namespace) -> dict[str, list[str]]:
     for scale in filter(None, args.guidance.split(",")):
         variants[f"_cfg{float(scale):g}"] = ["policy.mode=open_loop", "policy.steps=10",
                                              f"policy.guidance_scale={float(scale)}"]
+    for entry in args.idm_run:
+        name, _, run = entry.partition("=")
+        if not (name and run):
+            raise SystemExit(f"--idm-run {entry!r}: give NAME=RUN, RUN a run whose idm/ stage decodes the frames")
+        variants[f"_idm_{name}"] = ["policy.mode=open_loop", "policy.steps=10", f"policy.idm_run={run}"]
     table = {name + suffix: [*overrides, *extra]
              for suffix, extra in variants.items() for name, overrides in vidar.items()}
     for entry in args.bc_run:
@@ -127,6 +135,8 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--steps", default="", metavar="S,T", help="also every Vidar row with S sampling steps")
     parser.add_argument("--guidance", default="", metavar="G,H",
                         help="also every Vidar row sampled with classifier-free guidance scale G (1: none)")
+    parser.add_argument("--idm-run", action="append", default=[], metavar="NAME=RUN",
+                        help="also every Vidar row with the IDM of RUN (a `train target=idm` run); repeat for several")
     parser.add_argument("--bc-run", action="append", default=[], metavar="[NAME=]RUN",
                         help="a `train target=bc` run evaluated as row NAME (default bc); repeat for several")
     parser.add_argument("--summarize", action="store_true", help="only tabulate the rows OUT already holds")

@@ -45,11 +45,11 @@ def test_the_table_pairs_rows_by_seed_and_says_when_a_difference_is_beyond_the_n
     assert (tmp_path / "cpu_policy_table.md").read_text().strip() == text
 
 
-def test_bc_runs_become_named_rows_and_each_replan_step_count_or_guidance_a_copy_of_the_vidar_rows():
+def test_bc_runs_become_named_rows_and_each_replan_step_count_guidance_or_idm_a_copy_of_the_vidar_rows():
     import argparse
 
     table = load().rows(argparse.Namespace(run="R", rerankers="progress", replan="2,4", steps="20", guidance="1,4.5",
-                                           bc_run=["bc10=/runs/a", "/runs/b"]))
+                                           idm_run=["r4k=/runs/idm"], bc_run=["bc10=/runs/a", "/runs/b"]))
     assert table["bc10"] == ["policy=bc", "policy.run=/runs/a"] and table["bc"] == ["policy=bc", "policy.run=/runs/b"]
     assert list(table)[:2] == ["vidar_k1", "vidar_k4_progress"] and "policy.mode=open_loop" in table["vidar_k1"]
     replan = table["vidar_k4_progress_replan2"]
@@ -58,8 +58,13 @@ def test_bc_runs_become_named_rows_and_each_replan_step_count_or_guidance_a_copy
     assert {"policy.mode=open_loop", "policy.steps=20"} <= set(table["vidar_k1_steps20"])
     assert {"policy.guidance_scale=1.0", "policy.steps=10", "policy.candidates=1"} <= set(table["vidar_k1_cfg1"])
     assert "policy.guidance_scale=4.5" in table["vidar_k4_progress_cfg4.5"]
-    assert set(load().rows(argparse.Namespace(run="R", rerankers="", replan="", steps="", guidance="",
+    assert {"policy.run=R", "policy.idm_run=/runs/idm", "policy.candidates=4"} <= set(table["vidar_k4_progress_idm_r4k"])
+    assert "policy.idm_run=/runs/idm" not in table["vidar_k1"]
+    assert set(load().rows(argparse.Namespace(run="R", rerankers="", replan="", steps="", guidance="", idm_run=[],
                                               bc_run=[]))) == {"vidar_k1"}
+    with pytest.raises(SystemExit, match="NAME=RUN"):
+        load().rows(argparse.Namespace(run="R", rerankers="", replan="", steps="", guidance="", idm_run=["/runs/idm"],
+                                       bc_run=[]))
 
 
 def test_the_success_curve_puts_each_evaluation_at_its_training_minutes(tmp_path, monkeypatch):

@@ -31,9 +31,9 @@ data:
 
 idm:
   train:
-    max_steps: 1000
+    max_steps: 4000        # about 23 min: with the same video model, K = 1 success 0/20 after 1,000 IDM steps, 4/20 after 4,000
   optim:
-    warmup_steps: 100
+    warmup_steps: 400
 
 reranker:
   train:
