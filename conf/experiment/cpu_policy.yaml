@@ -16,7 +16,7 @@ defaults:
 target: all
 stage:
   finetune:
-    max_steps: 6000        # about 57 min of the latent DiT on 2 cores: K = 1 success 2/20 at 3,000 steps, 5/20 at 6,000, 2/20 at 9,000
+    max_steps: 6000        # 57 min on 2 Xeon cores (0.57 s a step; 0.87-1.23 s on an AMD EPYC's 2): K = 1 success 2/20 at 3,000 steps, 5/20 at 6,000, 2/20 at 9,000
     # the backbone's constant rate, no EMA: with video.ema_decay=0.999 and lr_decay=cosine, K = 1 0/20 (docs/results/policy.md)
 
 data:
@@ -31,7 +31,7 @@ data:
 
 idm:
   train:
-    max_steps: 4000        # about 23 min: with the same video model, K = 1 success 0/20 after 1,000 IDM steps, 4/20 after 4,000
+    max_steps: 4000        # 23 min on an AMD EPYC's 2 cores: with the same video model, K = 1 success 0/20 after 1,000 IDM steps, 4/20 after 4,000
   optim:
     warmup_steps: 400
 
