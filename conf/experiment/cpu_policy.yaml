@@ -31,7 +31,7 @@ data:
 
 idm:
   train:
-    max_steps: 4000        # 23 min on an AMD EPYC's 2 cores: with the same video model, K = 1 success 0/20 after 1,000 IDM steps, 4/20 after 4,000
+    max_steps: 4000        # 14-23 min on an AMD EPYC's 2 cores: with the same video model, K = 1 success 0/20 after 1,000 IDM steps, 4/20 after 4,000
   optim:
     warmup_steps: 400
 
