@@ -3,7 +3,10 @@ random pick it is compared with."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
+import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -18,6 +21,8 @@ from vidar.progress import ProgressModel, ProgressModule, load_progress_model
 from vidar.rerank.base import Candidates, checked_ranking
 from vidar.rerank.progress import ProgressReranker
 from vidar.rerank.random_pick import RandomReranker
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_each_frame_is_labelled_with_its_progress_through_the_episode(tmp_path):
@@ -135,11 +140,21 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
                              "data.generate.kind=synthetic", "callbacks.aloha_eval=null", tiny=False),
               tmp_path / "other_run")
     cfg = compose_config(*tiny, "backbone.autoencoder.max_steps=2", "experiment=cpu_policy", f"data.root={tmp_path / 'demos'}", "data.generate=null",
-                         "callbacks.aloha_eval=null", "reranker.train.width=4", tiny=False)
+                         "callbacks.aloha_eval=null", "reranker.train.width=4",
+                         "idm.train.codec_round_trip.probability=0.5", tiny=False)
     assert cfg.reranker.name == "progress" and list(cfg.stage) == ["finetune"] and cfg.data.fps == 5
     assert cfg.backbone.name == "latent_dit"
     summary = train(cfg, tmp_path / "run")
     assert summary["idm"]["global_step"] == 2 and summary["progress"]["global_step"] == 2
     assert summary["autoencoder"]["global_step"] == 2
+    assert list(summary).index("autoencoder") < list(summary).index("idm")  # the IDM trains on its round trip
     assert [(s["name"], s["global_step"]) for s in summary["video"]] == [("finetune", 2)]
     assert (tmp_path / "run" / "progress" / "weights.safetensors").is_file()
+
+    # bench/idm_decoding_gap.py on the run: its IDM on real, codec round-tripped and imagined held-out frames
+    spec = importlib.util.spec_from_file_location("idm_decoding_gap", ROOT / "bench" / "idm_decoding_gap.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    info, table = bench.measure(str(tmp_path / "run"), {"run": str(tmp_path / "run")}, per_episode=2, steps=2)
+    assert info["clips"] == 4 and math.isfinite(info["psnr"])  # 2 clips of each of the 2 held-out episodes
+    assert list(table["run"]) == ["real", "codec", "imagined"] and all(math.isfinite(v) for v in table["run"].values())

@@ -17,3 +17,7 @@ train:
   augment:
     color_jitter: 0.2  # brightness / contrast / saturation strength; 0 turns it off
     flip: false        # mirror frames and swap the arms (vidar.data.augment)
+  codec_round_trip:    # train on frames as a latent video model's frozen codec returns them (vidar.idm.codec_round_trip)
+    probability: 0.0   # share of each training batch's frames replaced by decode(encode(frame)); 0 turns it off
+    latent_noise: 0.0  # std of Gaussian noise on the normalised latents before decoding
+    weights: null      # the autoencoder's weights file; null: the run's own autoencoder/weights.safetensors

@@ -21,6 +21,8 @@ from vidar.training.frame_models import FrameModelModule
 
 NAME = "frame_autoencoder"
 """The model's name in its weights' identity."""
+RUN_FOLDER = "autoencoder"
+"""Its stage's folder in a run: RUN/autoencoder/weights.safetensors is a latent backbone's `pretrained`."""
 
 
 def _block(c_in: int, c_out: int) -> nn.Sequential:

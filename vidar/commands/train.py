@@ -17,6 +17,7 @@ from vidar.checkpoints import RUN_CONFIG, WEIGHTS
 from vidar.data.sources import target_embodiment
 from vidar.embodiment import EmbodimentSpec, is_simulator
 from vidar.errors import ConfigError
+from vidar.idm.codec_round_trip import require_codec
 from vidar.runs import EMBODIMENT_RECORD
 from vidar.stages.autoencoder import FOLDER as AUTOENCODER, train_autoencoder
 from vidar.stages.bc import train_bc
@@ -127,6 +128,9 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     require_strategy(cfg.trainer.get("strategy"))
     checked = TrainSettings.from_config(cfg)
     preflight(checked)  # before any data is collected or any stage trains
+    if checked.target in ("idm", "all"):  # the IDM's codec round trip: this run's autoencoder, trained first, or a file
+        require_codec(checked.idm_train.codec_round_trip, run_dir,
+                      trained_first=checked.target == "all" and checked.autoencoder is not None)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     run_dir.mkdir(parents=True, exist_ok=True)
     spec = target_embodiment(cfg.data)  # collects the target's episodes first when they are missing
@@ -144,15 +148,15 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     summary: dict[str, Any] = {"target": run.target, "run_dir": str(run_dir)}
     if run.target == "bc":
         summary["bc"] = train_bc(run, run_dir, spec).as_dict()
-    if run.target in ("idm", "all"):  # first: the video stages' simulator evaluation decodes with this IDM
+    if codec is not None:  # first: the IDM may train on its round trip (idm.train.codec_round_trip)
+        r = train_autoencoder(run, codec, run_dir, spec)
+        summary["autoencoder"] = r.as_dict()
+    if run.target in ("idm", "all"):  # before the video stages: their simulator evaluation decodes with this IDM
         r = train_idm(run, run_dir, spec)
         summary["idm"] = r.as_dict()
     if run.progress is not None and run.target in ("progress", "all"):  # before the video stages, which rank with it
         r = train_progress(run, run_dir, spec)
         summary["progress"] = r.as_dict()
-    if codec is not None:
-        r = train_autoencoder(run, codec, run_dir, spec)
-        summary["autoencoder"] = r.as_dict()
     if run.target in ("video", "all"):
         summary["video"] = [r.as_dict() for r in train_video(run, run_dir)]
     if rank_zero_only.rank == 0:  # one writer under DDP

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +32,9 @@ class IDMModule(L.LightningModule):
 
     Batches are dicts with `frame` [B,3,H,W] in [-1,1] and real-unit `action` [B, A]. When the
     model's normaliser is not fitted at the start of fit, it is fitted on all training actions
-    (the datamodule's `train_actions()`, else one pass over its train dataloader).
+    (the datamodule's `train_actions()`, else one pass over its train dataloader). `train_frames`, when given,
+    transforms each training batch's frames (not the validation's) before the model sees them, e.g.
+    `vidar.idm.codec_round_trip.CodecRoundTrip`.
     """
 
     def __init__(
@@ -47,6 +49,7 @@ class IDMModule(L.LightningModule):
         gripper_indices: Sequence[int] = (6, 13),
         mask_images: int = 4,
         tolerances: Sequence[float] | None = None,
+        train_frames: Callable[[Tensor], Tensor] | None = None,
     ) -> None:
         super().__init__()
         if not lr > 0:
@@ -59,8 +62,9 @@ class IDMModule(L.LightningModule):
         self.gripper_indices = tuple(int(i) for i in gripper_indices)
         self.tolerances = None if tolerances is None else tuple(float(t) for t in tolerances)
         self.mask_images = int(mask_images)
+        self.train_frames = train_frames
         self._mask_rows: dict[str, Tensor] = {}
-        self.save_hyperparameters(ignore=["model"])
+        self.save_hyperparameters(ignore=["model", "train_frames"])
 
     def forward(self, frames: Tensor) -> IDMOutput:
         """The model's output (normalised actions and auxiliary tensors) for frames [B,3,H,W]."""
@@ -90,6 +94,8 @@ class IDMModule(L.LightningModule):
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         """Loss of one batch; a NaN or infinite loss stops training with a TrainingError."""
         frames, actions = batch["frame"], batch["action"]
+        if self.train_frames is not None:
+            frames = self.train_frames(frames)
         loss, terms = self.model.loss(self.model.checked(frames), actions)
         require_finite_loss(loss, self.global_step, "IDM")
         size = frames.shape[0]

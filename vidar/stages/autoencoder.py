@@ -5,13 +5,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from vidar.backbones.frame_autoencoder import FrameAutoencoder, FrameAutoencoderModule
+from vidar.backbones.frame_autoencoder import RUN_FOLDER, FrameAutoencoder, FrameAutoencoderModule
 from vidar.embodiment import EmbodimentSpec
 from vidar.errors import ConfigError
 from vidar.stages import FrameStage, StageResult, run_stage
 from vidar.training.settings import AutoencoderTrainSettings, TrainSettings
 
-FOLDER = "autoencoder"
+FOLDER = RUN_FOLDER
 """The stage's folder in a run: RUN/autoencoder/weights.safetensors is the backbone's `pretrained`."""
 
 

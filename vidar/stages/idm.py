@@ -14,6 +14,7 @@ from vidar.checkpoints import load_weights
 from vidar.data.datamodule import FrameDataModule
 from vidar.data.sources import prepare_source, target_source
 from vidar.embodiment import EmbodimentSpec
+from vidar.idm.codec_round_trip import CodecRoundTrip
 from vidar.runs import identity
 from vidar.stages import StageResult, build_trainer, run_stage
 from vidar.training.distributed import shards_parameters
@@ -25,8 +26,8 @@ class IDMTraining:
 
     name = "idm"
 
-    def __init__(self, run: TrainSettings, spec: EmbodimentSpec) -> None:
-        self.run, self.spec = run, spec
+    def __init__(self, run: TrainSettings, spec: EmbodimentSpec, run_dir: Path) -> None:
+        self.run, self.spec, self.run_dir = run, spec, run_dir
 
     @property
     def identity(self) -> dict[str, str]:
@@ -41,8 +42,10 @@ class IDMTraining:
         from vidar.idm.module import IDMModule
 
         optim = self.run.idm_optim
+        round_trip = CodecRoundTrip.from_config(self.run.idm_train.codec_round_trip, self.run_dir)
         return IDMModule(self.model, lr=optim.lr, warmup_steps=optim.warmup_steps, weight_decay=optim.weight_decay,
-                         gripper_indices=self.spec.gripper_indices, tolerances=self.spec.tolerances.tolist())
+                         gripper_indices=self.spec.gripper_indices, tolerances=self.spec.tolerances.tolist(),
+                         train_frames=round_trip)
 
     @cached_property
     def datamodule(self) -> FrameDataModule:
@@ -71,7 +74,7 @@ def train_idm(run: TrainSettings, run_dir: Path, spec: EmbodimentSpec) -> StageR
     from vidar.idm.evaluate import write_idm_summary
     from vidar.idm.module import IDMModule
 
-    training = IDMTraining(run, spec)
+    training = IDMTraining(run, spec, run_dir)
     result = run_stage(training, run_dir / "idm")
     if rank_zero_only.rank == 0:
         model = training.model

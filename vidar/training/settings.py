@@ -94,6 +94,7 @@ class IDMTrainSettings:
     val_train_episodes: int
     extra_data: list[Any]
     augment: dict[str, Any] | None
+    codec_round_trip: dict[str, Any] | None
 
 
 @dataclass(frozen=True)
