@@ -1,7 +1,8 @@
 # @package _global_
 # The whole policy from scratch on 2 CPU cores in one resumable command (issue 24): 24 clean transfer-cube
-# demonstrations collected, the ResNet IDM, the progress reranker's model, a frame autoencoder and the tiny DiT
-# in its latent space (backbone=latent_dit) trained on the target only, then the Vidar policy (K = 4, progress
+# demonstrations collected, a frame autoencoder, the ResNet IDM (on real frames and their round trip through the
+# autoencoder), the progress reranker's model and the tiny DiT in the autoencoder's latent space
+# (backbone=latent_dit) trained on the target only, then the Vidar policy (K = 4, progress
 # reranker, open loop) evaluated on 10 unseen seeds:
 #   python -m vidar train experiment=cpu_policy hydra.run.dir=RUN        # rerun the same line to resume
 # The run's other rows on the same seeds (docs/results/policy.md), RERANKER = none (K = 1), heuristic, random:
@@ -33,6 +34,9 @@ data:
 idm:
   train:
     max_steps: 4000        # 14-23 min on an AMD EPYC's 2 cores: with the same video model, K = 1 success 0/20 after 1,000 IDM steps, 4/20 after 4,000
+    codec_round_trip:      # half of each batch through the run's frozen autoencoder (trained first): with the same video model, K = 1 4/20 -> 8/20
+      probability: 0.5
+      latent_noise: 0.0    # 0.3 (27.4 dB round trips): 7/20
   optim:
     warmup_steps: 400
 
