@@ -44,10 +44,11 @@ def clips(run: str, cfg, per_episode: int) -> list[dict]:
 
 
 def versions(module, items: list[dict], samples: int, steps: int) -> tuple[dict[str, torch.Tensor], float]:
-    """Frames 1..T-1 of every clip as [N, 3, H, W] per version, and the imagined frames' PSNR."""
+    """Frames 1..T-1 of every clip as [N, 3, H, W] per version (the imagined ones `samples` times as many, clip by
+    clip), and the imagined frames' PSNR."""
     backbone = module.backbone
     real = torch.stack([item["video"] for item in items])  # [B, T, 3, H, W]
-    out = {"real": real[:, 1:].repeat_interleave(samples, 0).flatten(0, 1)}
+    out = {"real": real[:, 1:].flatten(0, 1)}
     codec = getattr(backbone, "codec", None)
     with torch.no_grad():
         if codec is not None:
@@ -56,7 +57,7 @@ def versions(module, items: list[dict], samples: int, steps: int) -> tuple[dict[
         imagined = pipeline(real[:, 0], [item["prompt"] for item in items], real.shape[1],
                             seeds=list(range(samples)))  # [B, K, T, 3, H, W]
     out["imagined"] = imagined[:, :, 1:].flatten(0, 2)
-    error = ((out["imagined"] - out["real"]) ** 2).flatten(1).mean(1)
+    error = ((out["imagined"] - real[:, 1:].repeat_interleave(samples, 0).flatten(0, 1)) ** 2).flatten(1).mean(1)
     psnr = float((10 * torch.log10(4 / error.clamp_min(1e-10))).mean())
     return out, psnr
 
@@ -71,12 +72,14 @@ def measure(run: str, idms: dict[str, str], per_episode: int = 4, samples: int =
     frames, psnr = versions(module, items, samples, steps)
     info = {"clips": len(items), "frames": items[0]["video"].shape[0], "psnr": psnr,
             "sample_s": time.perf_counter() - start}
-    actions = torch.stack([item["actions"] for item in items])[:, 1:].repeat_interleave(samples, 0)
-    actions = actions.flatten(0, 1).float()
+    actions = torch.stack([item["actions"] for item in items])[:, 1:].float()  # [B, T - 1, A]
+    targets = {version: (actions.repeat_interleave(samples, 0) if version == "imagined" else actions).flatten(0, 1)
+               for version in frames}
     table = {}
     for name, idm_run in idms.items():
         model, _ = load_idm(idm_run, device="cpu")
-        table[name] = {version: float((model.predict(batch) - actions).abs().mean()) for version, batch in frames.items()}
+        table[name] = {version: float((model.predict(batch) - targets[version]).abs().mean())
+                       for version, batch in frames.items()}
     return info, table
 
 

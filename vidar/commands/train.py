@@ -13,13 +13,14 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from vidar import builders
 from vidar.atomic import write_json
+from vidar.backbones.frame_autoencoder import RUN_FOLDER
 from vidar.checkpoints import RUN_CONFIG, WEIGHTS
 from vidar.data.sources import target_embodiment
 from vidar.embodiment import EmbodimentSpec, is_simulator
 from vidar.errors import ConfigError
 from vidar.idm.codec_round_trip import require_codec
 from vidar.runs import EMBODIMENT_RECORD
-from vidar.stages.autoencoder import FOLDER as AUTOENCODER, train_autoencoder
+from vidar.stages.autoencoder import train_autoencoder
 from vidar.stages.bc import train_bc
 from vidar.stages.idm import train_idm
 from vidar.stages.progress import train_progress
@@ -138,7 +139,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     codec = checked.autoencoder if checked.target in ("video", "all") else None
     if codec is not None:  # a latent backbone's codec trained by this run: its file is the backbone's `pretrained`
         with open_dict(cfg):
-            cfg.backbone.pretrained = str((run_dir / AUTOENCODER / WEIGHTS).resolve())
+            cfg.backbone.pretrained = str((run_dir / RUN_FOLDER / WEIGHTS).resolve())
     run = TrainSettings.from_config(cfg)  # the settings of the config fitted to the embodiment and the run folder
     if needs_simulator(cfg):  # once the config fits the embodiment: a robot the simulator does not run needs none
         require_simulator()

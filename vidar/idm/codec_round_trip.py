@@ -52,7 +52,7 @@ class CodecRoundTrip:
         unknown = sorted(set(config or {}) - set(KEYS))
         if unknown:
             raise ConfigError(f"idm.train.codec_round_trip has unknown keys {unknown}; allowed: {', '.join(KEYS)}")
-        if not config or not float(config.get("probability") or 0):
+        if not enabled(config):
             return None
         require_codec(config, run_dir)
         return cls(load_frame_autoencoder(codec_weights(config, run_dir)), float(config["probability"]),
@@ -73,6 +73,11 @@ class CodecRoundTrip:
         return out
 
 
+def enabled(config: Mapping[str, Any] | None) -> bool:
+    """Whether `idm.train.codec_round_trip` turns the round trip on (a probability above 0)."""
+    return bool(config) and float(config.get("probability") or 0) > 0
+
+
 def codec_weights(config: Mapping[str, Any], run_dir: Path) -> Path:
     """The autoencoder weights file the round trip reads: `weights`, else the run's own."""
     given = config.get("weights")
@@ -82,7 +87,7 @@ def codec_weights(config: Mapping[str, Any], run_dir: Path) -> Path:
 def require_codec(config: Mapping[str, Any] | None, run_dir: Path, trained_first: bool = False) -> None:
     """Raise ConfigError when the round trip is on but its autoencoder does not exist and will not be trained
     before the IDM (`trained_first`: this run's autoencoder stage runs first and writes the run's own)."""
-    if not config or not float(config.get("probability") or 0) or (trained_first and not config.get("weights")):
+    if not enabled(config) or (trained_first and not config.get("weights")):
         return
     weights = codec_weights(config, run_dir)
     if not weights.is_file():

@@ -11,14 +11,10 @@ from vidar.errors import ConfigError
 from vidar.stages import FrameStage, StageResult, run_stage
 from vidar.training.settings import AutoencoderTrainSettings, TrainSettings
 
-FOLDER = RUN_FOLDER
-"""The stage's folder in a run: RUN/autoencoder/weights.safetensors is the backbone's `pretrained`."""
-
-
 class AutoencoderTraining(FrameStage):
     """The autoencoder stage of a run with a latent backbone (settings: `backbone.autoencoder`)."""
 
-    name = FOLDER
+    name = RUN_FOLDER
 
     def build_model(self) -> FrameAutoencoder:
         s = self.settings
@@ -37,4 +33,4 @@ def train_autoencoder(run: TrainSettings, settings: AutoencoderTrainSettings | N
     if settings is None:
         raise ConfigError("the autoencoder stage trains a latent backbone's codec; choose backbone=latent_dit with "
                           "backbone.pretrained=null")
-    return run_stage(AutoencoderTraining(run, settings, spec), run_dir / FOLDER)
+    return run_stage(AutoencoderTraining(run, settings, spec), run_dir / RUN_FOLDER)
