@@ -104,8 +104,8 @@ def table(done: dict[str, dict]) -> str:
         raise SystemExit("no vidar_k1 row (OUT/vidar_k1/results.json), which the others are paired against: run "
                          "the comparison without --summarize, or give the --out that holds it")
     reference = by_seed(done["vidar_k1"])
-    lines = ["| row | episodes | success | reward stages 1-4 | success - K=1 (95% CI) | max stage - K=1 (95% CI) |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| row | episodes | success | reward stages 1-4 | success - K=1 (95% CI) | max stage - K=1 (95% CI) "
+             "| clipped steps (arm joints) |", "|---|---|---|---|---|---|---|"]
     for name, results in done.items():
         episodes = by_seed(results)
         seeds = sorted(set(episodes) & set(reference))
@@ -119,8 +119,17 @@ def table(done: dict[str, dict]) -> str:
                                      np.array([float(reference[s][key]) for s in seeds]))
             cells.append(f"{mean:+.2f} ({low:+.2f}, {high:+.2f})")
         lines.append(f"| {name} | {results['episodes']} | {results['success_rate']:.2f} | {stages} | {cells[0]} "
-                     f"| {cells[1]} |")
+                     f"| {cells[1]} | {clipping(results['per_episode'])} |")
     return "\n".join(lines)
+
+
+def clipping(episodes: list[dict]) -> str:
+    """Executed steps whose action was clipped at the joint limits, of all executed; in brackets those with an arm
+    joint clipped (the rest only saturate a gripper at 0 or 1, where the demonstrations hold it most of the time)."""
+    if not episodes or not all({"steps", "clipped_steps", "clipped_arm_steps"} <= set(e) for e in episodes):
+        return "-"  # results written before the arm joints were counted apart
+    total = lambda key: sum(int(e[key]) for e in episodes)  # noqa: E731
+    return f"{total('clipped_steps')} of {total('steps')} ({total('clipped_arm_steps')})"
 
 
 def main(argv: list[str] | None = None) -> str:

@@ -19,8 +19,11 @@ def load():
     return module
 
 
-def results(max_rewards: list[int]) -> dict:
+def results(max_rewards: list[int], clipped: tuple[int, int] | None = None) -> dict:
     rows = [{"seed": 100000 + i, "max_reward": m, "success": m == 4} for i, m in enumerate(max_rewards)]
+    if clipped is not None:  # every episode 400 steps, `clipped` = (any entry, an arm joint) clipped in each
+        for row in rows:
+            row.update(steps=400, clipped_steps=clipped[0], clipped_arm_steps=clipped[1])
     return {"episodes": len(rows), "success_rate": sum(r["success"] for r in rows) / len(rows),
             "stage_rates": {str(s): sum(m >= s for m in max_rewards) / len(rows) for s in range(1, 5)},
             "per_episode": rows}
@@ -32,16 +35,18 @@ def test_the_table_pairs_rows_by_seed_and_says_when_a_difference_is_beyond_the_n
     assert (mean, low, high) == (3.0, 3.0, 3.0)
     mean, low, high = bench.paired([1, 0] * 10, [0, 1] * 10)
     assert mean == 0.0 and low < 0 < high  # as often better as worse: no difference shown
-    for name, rewards in {"vidar_k1": [1, 0, 2, 0] * 5, "vidar_k4_progress": [4, 2, 4, 1] * 5,
-                          "vidar_k4_random": [0, 1, 2, 0] * 5}.items():
+    for name, rewards, clipped in [("vidar_k1", [1, 0, 2, 0] * 5, (30, 2)), ("vidar_k4_progress", [4, 2, 4, 1] * 5, None),
+                                   ("vidar_k4_random", [0, 1, 2, 0] * 5, (0, 0))]:
         (tmp_path / name).mkdir()
-        (tmp_path / name / "results.json").write_text(json.dumps(results(rewards)))
+        (tmp_path / name / "results.json").write_text(json.dumps(results(rewards, clipped)))
     text = bench.main(["--run", "RUN", "--out", str(tmp_path), "--rerankers", "progress,random,heuristic",
                        "--summarize"])
     lines = {line.split(" | ")[0].strip("| "): line for line in text.splitlines()[2:]}
     assert set(lines) == {"vidar_k1", "vidar_k4_progress", "vidar_k4_random"}  # a row not run is left out
     assert "| +0.50 (+0.25, +0.75) |" in lines["vidar_k4_progress"]  # success: 10 of 20 more, beyond the noise
-    assert "+2.00" in lines["vidar_k4_progress"].split(" | ")[-1]
+    assert "+2.00" in lines["vidar_k4_progress"].split(" | ")[-2]
+    assert lines["vidar_k1"].endswith("| 600 of 8000 (40) |") and lines["vidar_k4_random"].endswith("| 0 of 8000 (0) |")
+    assert lines["vidar_k4_progress"].endswith("| - |")  # results from before arm joints were counted apart
     assert (tmp_path / "cpu_policy_table.md").read_text().strip() == text
 
 

@@ -83,13 +83,17 @@ def test_out_of_range_action_is_clipped_counted_and_logged_once(cube_sim, caplog
             cube_sim.step(action, render=False)
         waist_ctrl = float(cube_sim.physics.data.ctrl[0])
         cube_sim.step(obs.qpos, render=False)
-    assert cube_sim.clipped_steps == 3
+        gripper_only = obs.qpos.astype(np.float64)
+        gripper_only[13] = -0.2
+        cube_sim.step(gripper_only, render=False)
+    assert cube_sim.clipped_steps == 4
+    assert cube_sim.clipped_arm_steps == 3
     assert len([r for r in caplog.records if "clipped" in r.getMessage()]) == 1
     waist_limit = cube_sim.physics.model.jnt_range[0, 1]
     assert cube_sim.action_high[0] == pytest.approx(waist_limit) and cube_sim.action_high[6] == 1.0
     assert waist_ctrl == pytest.approx(waist_limit)
     cube_sim.reset(1, render=False)
-    assert cube_sim.clipped_steps == 0
+    assert cube_sim.clipped_steps == 0 and cube_sim.clipped_arm_steps == 0
 
 
 def test_unknown_task_split_or_camera_raises_config_error_listing_the_choices():

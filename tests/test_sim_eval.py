@@ -43,6 +43,7 @@ def test_scripted_policy_succeeds_and_eval_writes_results_and_a_video(compose_co
     assert results["max_rewards"] == [4] and results["per_episode"][0]["steps"] == 400
     on_disk = json.loads((tmp_path / "results.json").read_text())
     assert on_disk["success_rate"] == 1.0 and on_disk["policy"] == "scripted" and on_disk["wall_time_s"] > 0
+    assert on_disk["clipped_steps"] == [0] and on_disk["clipped_arm_steps"] == [0]
     video = tmp_path / "videos" / "episode_000_seed100000.mp4"
     assert on_disk["videos"] == [str(video)] and video.stat().st_size > 0
     frames = iio.imread(video)

@@ -162,6 +162,7 @@ class AlohaSim(_RewardTracking):
         self._reward = 0
         self._max_reward = 0
         self.clipped_steps = 0
+        self.clipped_arm_steps = 0
         self.scene: SceneParams | None = None
 
     @property
@@ -213,7 +214,7 @@ class AlohaSim(_RewardTracking):
         apply_scene(self.physics, self.scene)
         gym_sim.BOX_POSE[0] = object_pose(self._task_name, self._seed)
         timestep = self._env.reset()
-        self._steps = self._reward = self._max_reward = self.clipped_steps = 0
+        self._steps = self._reward = self._max_reward = self.clipped_steps = self.clipped_arm_steps = 0
         return self._observation(timestep.observation, render)
 
     def step(self, action: np.ndarray, render: bool = True) -> Observation:
@@ -227,7 +228,11 @@ class AlohaSim(_RewardTracking):
         return self._observation(timestep.observation, render)
 
     def _checked_action(self, action: np.ndarray) -> np.ndarray:
-        """The action as float64 [14], finite, clipped to the bounds (counting and logging clipping)."""
+        """The action as float64 [14], finite, clipped to the bounds (counting and logging clipping).
+
+        `clipped_steps` counts the steps with any entry clipped, `clipped_arm_steps` those with an arm joint
+        clipped: the demonstrations hold a gripper exactly at its bound (0 or 1) in most steps, so a policy
+        that reproduces them saturates the grippers often, while an arm joint past its limit is a wrong action."""
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (ACTION_DIM,):
             raise DataError(
@@ -250,6 +255,7 @@ class AlohaSim(_RewardTracking):
                     self._task_name, self._seed, self._steps, out.tolist(),
                 )
             self.clipped_steps += 1
+            self.clipped_arm_steps += int(not set(out.tolist()) <= set(GRIPPER_INDICES))
         return clipped
 
     def _observation(self, raw: dict, render: bool) -> Observation:
