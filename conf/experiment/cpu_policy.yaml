@@ -19,7 +19,7 @@ stage:
   finetune:
     max_steps: 6000        # 57 min on 2 Xeon cores (0.57 s a step; 0.61-1.23 s on an AMD EPYC's 2): K = 1 success 2/20 at 3,000 steps, 5/20 at 6,000, 2/20 at 9,000
     # (1,000-step IDM); with the 4,000-step IDM below, 2/20 at 3,000 and 4/20 at 6,000 (K = 4 progress 5/20), 87 min of training on the EPYC;
-    # with that IDM on codec round trips too, 5/20 at 6,000 (K = 4 progress 4/20), 78 min on the EPYC
+    # with that IDM on codec round trips too, 5/20 at 6,000 (K = 4 progress 4/20), 78 min on the EPYC; a second run 4/20 (5/20), 83 min
     # the backbone's constant rate, no EMA: with video.ema_decay=0.999 and lr_decay=cosine, K = 1 0/20 (docs/results/policy.md)
 
 data:
