@@ -241,6 +241,9 @@ def test_an_episode_that_raises_is_recorded_the_rest_go_on_and_a_rerun_runs_only
     lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == 3 and json.loads((tmp_path / "results.json").read_text())["episodes"] == 2
     CrashingPolicy.crash_on = set()
+    old = json.loads(lines[0])  # seed 7's episode as journalled before arm-joint clipping was counted apart
+    del old["clipped_arm_steps"]
+    (tmp_path / "episodes.jsonl").write_text("\n".join([json.dumps(old), *lines[1:]]) + "\n")
     calls = []
     original = ScriptedPolicy.reset
 
@@ -255,6 +258,7 @@ def test_an_episode_that_raises_is_recorded_the_rest_go_on_and_a_rerun_runs_only
         ScriptedPolicy.reset = original
     assert calls == [8]  # only the failed episode runs again
     assert [r["seed"] for r in again["per_episode"]] == [7, 8, 9] and again["errors"] == [] and again["resumed_episodes"] == 2
+    assert again["clipped_arm_steps"] == [None, 0, 0] and again["clipped_steps"] == [0, 0, 0]
     with pytest.raises(ConfigError, match="holds episodes of another evaluation"):
         evaluate_policy(CrashingPolicy(chunk=20), out_dir=tmp_path, **{**settings, "max_steps": 30})
 

@@ -175,7 +175,7 @@ def summarise(rows: list[dict[str, Any]], errors: list[dict[str, Any]], seeds: l
                         for s in range(1, MAX_REWARD + 1)},
         "max_rewards": max_rewards,
         "clipped_steps": [r["clipped_steps"] for r in rows],
-        "clipped_arm_steps": [r["clipped_arm_steps"] for r in rows],
+        "clipped_arm_steps": [r.get("clipped_arm_steps") for r in rows],  # null: journalled before it was counted
         "per_episode": rows,
         "errors": errors,
         "fallbacks": sum(int((r.get("policy") or {}).get("fallbacks", 0)) for r in rows),
