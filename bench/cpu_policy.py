@@ -126,10 +126,11 @@ def table(done: dict[str, dict]) -> str:
 def clipping(episodes: list[dict]) -> str:
     """Executed steps whose action was clipped at the joint limits, of all executed; in brackets those with an arm
     joint clipped (the rest only saturate a gripper at 0 or 1, where the demonstrations hold it most of the time)."""
-    if not episodes or not all({"steps", "clipped_steps", "clipped_arm_steps"} <= set(e) for e in episodes):
+    keys = ("clipped_steps", "steps", "clipped_arm_steps")
+    if not episodes or not all(set(keys) <= set(e) for e in episodes):
         return "-"  # results written before the arm joints were counted apart
-    total = lambda key: sum(int(e[key]) for e in episodes)  # noqa: E731
-    return f"{total('clipped_steps')} of {total('steps')} ({total('clipped_arm_steps')})"
+    clipped, steps, arm = (sum(int(e[key]) for e in episodes) for key in keys)
+    return f"{clipped} of {steps} ({arm})"
 
 
 def main(argv: list[str] | None = None) -> str:
