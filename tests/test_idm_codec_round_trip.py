@@ -14,7 +14,8 @@ from vidar.commands.train import train
 from vidar.data.datamodule import FrameDataModule
 from vidar.data.synthetic import ensure_synthetic_dataset
 from vidar.errors import ConfigError
-from vidar.idm.codec_round_trip import CodecRoundTrip
+from vidar.data.augment import plain_dataset
+from vidar.idm.codec_round_trip import CodecRoundTrip, RoundTripFrames
 from vidar.idm.module import IDMModule
 from vidar.idm.resnet import ResNetIDM
 
@@ -107,3 +108,59 @@ def test_train_refuses_a_round_trip_without_an_autoencoder_before_collecting(com
     with pytest.raises(ConfigError, match=r"run/autoencoder/weights.safetensors does not exist"):
         train(cfg, tmp_path / "run")
     assert not (tmp_path / "demos").exists()  # refused before any demonstration was made
+
+
+class _Frames(torch.utils.data.Dataset):
+    """Items with a frame on the uint8 grid (as rendered frames are) and an index."""
+
+    def __init__(self, n: int = 40) -> None:
+        g = torch.Generator().manual_seed(1)
+        self.frames = torch.randint(0, 256, (n, 3, 16, 16), generator=g).float() / 127.5 - 1
+        self.reads = 0
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, index: int) -> dict:
+        self.reads += 1
+        return {"frame": self.frames[index], "index": torch.tensor(index)}
+
+
+def test_the_precomputed_round_trip_stores_each_frame_once_and_draws_it_per_item():
+    codec, plain = _codec(), _Frames()
+    decoded = CodecRoundTrip(codec, 1.0).decoded(plain.frames)
+    wrapped = CodecRoundTrip(codec, 1.0, precompute=True).precomputed(plain, batch_size=16)
+    assert plain.reads == len(plain) and wrapped.frames.dtype == torch.uint8  # one pass, one uint8 copy
+    assert len(wrapped) == len(plain) and plain_dataset(wrapped) is plain
+    for i in (0, 17, 39):
+        item = wrapped[i]
+        assert int(item["index"]) == i
+        torch.testing.assert_close(item["frame"], decoded[i], atol=1 / 127.5, rtol=0)  # its own frame's round trip
+
+    half = CodecRoundTrip(codec, 0.5, precompute=True).precomputed(plain)
+    torch.manual_seed(3)
+    changed = [not torch.equal(half[i]["frame"], plain.frames[i]) for i in range(len(plain))]
+    assert 8 < sum(changed) < 32  # about half of the items, drawn again on every read
+    torch.manual_seed(4)
+    assert changed != [not torch.equal(half[i]["frame"], plain.frames[i]) for i in range(len(plain))]
+
+    with pytest.raises(ConfigError, match=r"precompute=true stores one round trip per frame.*latent_noise=0 or precompute=false"):
+        CodecRoundTrip(codec, 0.5, latent_noise=0.3, precompute=True)
+
+
+def test_the_datamodule_wraps_training_frames_before_augmentation_and_scores_the_plain_ones(tmp_path):
+    root = tmp_path / "demos"
+    ensure_synthetic_dataset(root, episodes=3, num_steps=12, seed=3, height=32, width=32)
+    blank = CodecRoundTrip(_codec(), 1.0, precompute=True)
+    blank.decoded = lambda frames: torch.full_like(frames, -1.0)  # every round trip black, to see where it lands
+    data = FrameDataModule([{"root": str(root)}], 48, 32, batch_size=4, val_episodes=1, train_wrapper=blank.precomputed,
+                           augment={"color_jitter": 0.3})
+    data.setup("fit")
+    train_set = data.train_sets[0]
+    assert isinstance(train_set.dataset, RoundTripFrames)  # the round trip, inside the augmentation
+    frame = train_set[0]["frame"]
+    assert frame.min() == -1 and frame.max() == -1  # jitter keeps black black: the round trip came first
+    plain = data.split_datasets()["train"]
+    assert not isinstance(plain, RoundTripFrames) and plain[0]["frame"].std() > 0
+    assert data.train_actions().shape[0] == len(train_set)
+    assert data.val_set[0]["frame"].std() > 0  # validation reads rendered frames

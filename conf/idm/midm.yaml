@@ -27,3 +27,4 @@ train:
     probability: 0.0   # share of each training batch's frames replaced by decode(encode(frame)); 0 turns it off
     latent_noise: 0.0  # std of Gaussian noise on the normalised latents before decoding
     weights: null      # the autoencoder's weights file; null: the run's own autoencoder/weights.safetensors
+    precompute: false  # true: each frame's round trip once, before training (needs latent_noise 0); false: every batch

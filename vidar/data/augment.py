@@ -123,11 +123,15 @@ class FrameAugment:
         return out
 
 
-class AugmentedDataset(Dataset):
-    """A dataset whose items pass through `augment`; `store` and `len` are the wrapped dataset's."""
+class WrappedDataset(Dataset):
+    """A training dataset that wraps a plain one (`dataset`) item by item; `store` and `len` are the wrapped one's.
 
-    def __init__(self, dataset: Dataset, augment: FrameAugment) -> None:
-        self.dataset, self.augment = dataset, augment
+    `plain_dataset` unwraps any stack of them, for what must read the unchanged items (the final scores, the
+    actions the normaliser fits on).
+    """
+
+    def __init__(self, dataset: Dataset) -> None:
+        self.dataset = dataset
 
     @property
     def store(self) -> Any:
@@ -136,6 +140,21 @@ class AugmentedDataset(Dataset):
 
     def __len__(self) -> int:
         return len(self.dataset)
+
+
+def plain_dataset(dataset: Dataset) -> Dataset:
+    """`dataset` without any `WrappedDataset` around it."""
+    while isinstance(dataset, WrappedDataset):
+        dataset = dataset.dataset
+    return dataset
+
+
+class AugmentedDataset(WrappedDataset):
+    """A dataset whose items pass through `augment`."""
+
+    def __init__(self, dataset: Dataset, augment: FrameAugment) -> None:
+        super().__init__(dataset)
+        self.augment = augment
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         return self.augment(self.dataset[index])

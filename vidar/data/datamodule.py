@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 from abc import ABC, abstractmethod
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import lightning as L
@@ -12,7 +12,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
-from vidar.data.augment import AugmentedDataset, FrameAugment
+from vidar.data.augment import AugmentedDataset, FrameAugment, plain_dataset
 from vidar.data.clips import ClipDataset, FrameDataset, episode_cache_bytes
 from vidar.data.episode_ref import EpisodeRef
 from vidar.data.mixture import mixture_sampler
@@ -187,6 +187,8 @@ class FrameDataModule(_SourcesDataModule):
     every split, the training one included, for the final summary (`vidar.idm.evaluate`).
     `val_train_episodes` > 0 also validates the first that many training episodes, unaugmented, as split
     `train` (`idm/train_accuracy`: the paper's stopping criterion, 95%, can then end training).
+    `train_wrapper`, when given, wraps each plain training dataset before augmentation (a `WrappedDataset`, e.g.
+    `vidar.idm.codec_round_trip.RoundTripFrames`); validation and the final scores read the plain frames.
     """
 
     def __init__(
@@ -205,9 +207,11 @@ class FrameDataModule(_SourcesDataModule):
         episode_cache_mb: float = 0.0,
         val_train_episodes: int = 0,
         action_chunk: int = 0,
+        train_wrapper: Callable[[Dataset], Dataset] | None = None,
     ) -> None:
         super().__init__(sources, batch_size, num_workers, val_episodes, seed, episode_cache_mb, embodiment)
         self.height, self.width, self.stride = height, width, stride
+        self.train_wrapper = train_wrapper
         self.action_chunk = int(action_chunk)
         self.val_train_episodes = int(val_train_episodes)
         self.train_check: Dataset | None = None
@@ -224,10 +228,15 @@ class FrameDataModule(_SourcesDataModule):
         self._splits_ready = False
 
     def _build(self, episodes: list[EpisodeRef], source: dict[str, Any], train: bool) -> Dataset:
-        """Every `stride`-th frame of the episodes; training items pass through `augment` ({color_jitter, flip})."""
+        """Every `stride`-th frame of the episodes; training items pass through `train_wrapper`, then `augment`
+        ({color_jitter, flip})."""
         dataset = FrameDataset(episodes, self.height, self.width, embodiment=self.embodiment, stride=self.stride,
                                episode_cache_mb=self.episode_cache_mb, action_chunk=self.action_chunk)
-        return AugmentedDataset(dataset, self.augment) if train and self.augment is not None else dataset
+        if not train:
+            return dataset
+        if self.train_wrapper is not None:
+            dataset = self.train_wrapper(dataset)
+        return AugmentedDataset(dataset, self.augment) if self.augment is not None else dataset
 
     def setup(self, stage: str | None = None) -> None:
         """The target's train / val split, and every episode of each evaluation split (once)."""
@@ -236,7 +245,7 @@ class FrameDataModule(_SourcesDataModule):
             return
         self._splits_ready = True
         if self.val_train_episodes > 0:
-            plain = getattr(self.train_sets[0], "dataset", self.train_sets[0])  # without augmentation
+            plain = plain_dataset(self.train_sets[0])
             self.train_check = self._build(plain.store.episodes[: self.val_train_episodes], self.sources[0], train=False)
         for name, source in self.eval_sources.items():
             self.eval_sets[name] = self._build(source_episodes(source, self.embodiment), source, train=False)
@@ -263,7 +272,7 @@ class FrameDataModule(_SourcesDataModule):
     def split_datasets(self) -> dict[str, Dataset]:
         """Every split by name, without augmentation: train, val (when held out), then the evaluation splits."""
         self.setup("fit")
-        train = [getattr(d, "dataset", d) for d in self.train_sets]  # AugmentedDataset wraps the plain one
+        train = [plain_dataset(d) for d in self.train_sets]
         splits: dict[str, Dataset] = {"train": train[0] if len(train) == 1 else ConcatDataset(train)}
         if self.val_set is not None:
             splits["val"] = self.val_set
@@ -282,7 +291,7 @@ class FrameDataModule(_SourcesDataModule):
         self.setup("fit")
         parts = []
         for dataset in self.train_sets:
-            store = getattr(dataset, "dataset", dataset).store  # AugmentedDataset wraps the plain one
+            store = plain_dataset(dataset).store
             values = torch.cat([torch.from_numpy(e.read_signals(slice(None))[which][:: self.stride])
                                 for e in store.episodes])
             if values.shape[0] != len(dataset):

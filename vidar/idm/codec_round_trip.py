@@ -8,25 +8,39 @@ training batch's frames by `decode(encode(frame) + latent_noise * N(0, 1))` (nor
 is in units of the latents' spread); the noise stands in for the video model's own errors, larger than the
 codec's.
 
-Config (`idm.train.codec_round_trip`): `probability` (the share of frames; 0 turns it off), `latent_noise` and
+Without latent noise the round trip is a fixed function of the frame, so `precompute` can compute it once per
+training frame before the first step (`RoundTripFrames`, one uint8 copy of the frames in memory) instead of
+encoding and decoding half of every batch: on the `experiment=cpu_policy` run that costs a few seconds once
+where the batch-wise round trip made each IDM step about 40% dearer. Each training item then takes its frame's
+round trip with probability `probability`, before the colour jitter and flip (the batch-wise round trip comes
+after them).
+
+Config (`idm.train.codec_round_trip`): `probability` (the share of frames; 0 turns it off), `latent_noise`,
 `weights` (the autoencoder's weights file; null: the run's own `autoencoder/weights.safetensors`, which
-`target=all` with `backbone=latent_dit` trains before the IDM).
+`target=all` with `backbone=latent_dit` trains before the IDM) and `precompute` (true: once per frame, which
+needs `latent_noise` 0; false: on every batch).
 """
 
 from __future__ import annotations
 
+import logging
+import time
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import Tensor
+from torch.utils.data import Dataset
 
 from vidar.backbones.frame_autoencoder import RUN_FOLDER, load_frame_autoencoder
 from vidar.checkpoints import WEIGHTS
+from vidar.data.augment import WrappedDataset
 from vidar.errors import ConfigError
 
-KEYS = ("probability", "latent_noise", "weights")
+log = logging.getLogger(__name__)
+
+KEYS = ("probability", "latent_noise", "weights", "precompute")
 
 
 class CodecRoundTrip:
@@ -37,14 +51,20 @@ class CodecRoundTrip:
     it follows the frames' device on first use. Randomness comes from torch's global generator.
     """
 
-    def __init__(self, autoencoder: torch.nn.Module, probability: float, latent_noise: float = 0.0) -> None:
+    def __init__(self, autoencoder: torch.nn.Module, probability: float, latent_noise: float = 0.0,
+                 precompute: bool = False) -> None:
         if not 0 < float(probability) <= 1:
             raise ConfigError(f"idm.train.codec_round_trip.probability={probability} must be in (0, 1]; 0 turns the "
                               "round trip off (the class is then not built)")
         if not float(latent_noise) >= 0:
             raise ConfigError(f"idm.train.codec_round_trip.latent_noise={latent_noise} must be >= 0; e.g. 0.3")
+        if precompute and float(latent_noise) > 0:
+            raise ConfigError(f"idm.train.codec_round_trip.precompute=true stores one round trip per frame, so it cannot "
+                              f"draw new latent noise ({latent_noise}) each time; set latent_noise=0 or precompute=false")
         self.autoencoder = autoencoder.eval()
         self.probability, self.latent_noise = float(probability), float(latent_noise)
+        self.precompute = bool(precompute)
+        """True: `precomputed` wraps the training dataset; False: the IDM module calls this on every batch."""
 
     @classmethod
     def from_config(cls, config: Mapping[str, Any] | None, run_dir: Path) -> CodecRoundTrip | None:
@@ -56,21 +76,55 @@ class CodecRoundTrip:
             return None
         require_codec(config, run_dir)
         return cls(load_frame_autoencoder(codec_weights(config, run_dir)), float(config["probability"]),
-                   float(config.get("latent_noise") or 0))
+                   float(config.get("latent_noise") or 0), bool(config.get("precompute") or False))
+
+    @torch.no_grad()
+    def decoded(self, frames: Tensor) -> Tensor:
+        """Every frame's round trip, `decode(encode(frames) + latent_noise * N(0, 1))`, clamped to [-1, 1]."""
+        self.autoencoder.to(frames.device)
+        latents = self.autoencoder.encode(frames.float())
+        if self.latent_noise > 0:
+            latents = latents + self.latent_noise * torch.randn_like(latents)
+        return self.autoencoder.decode(latents).clamp(-1, 1).to(frames.dtype)
+
+    def precomputed(self, dataset: Dataset, batch_size: int = 64) -> RoundTripFrames:
+        """`dataset` (items with a `frame`) wrapped so that each item takes its frame's stored round trip with
+        probability `probability`; the round trips are computed here, once."""
+        return RoundTripFrames(dataset, self, batch_size)
 
     @torch.no_grad()
     def __call__(self, frames: Tensor) -> Tensor:
         chosen = torch.rand(frames.shape[0]) < self.probability
         if not bool(chosen.any()):
             return frames
-        self.autoencoder.to(frames.device)
         chosen = chosen.to(frames.device)
-        latents = self.autoencoder.encode(frames[chosen].float())
-        if self.latent_noise > 0:
-            latents = latents + self.latent_noise * torch.randn_like(latents)
         out = frames.clone()
-        out[chosen] = self.autoencoder.decode(latents).clamp(-1, 1).to(frames.dtype)
+        out[chosen] = self.decoded(frames[chosen])
         return out
+
+
+class RoundTripFrames(WrappedDataset):
+    """A frame dataset whose items take, with probability `round_trip.probability`, their frame's round trip
+    through `round_trip`'s autoencoder, computed for every item once here and kept as uint8 (3 * H * W bytes a
+    frame; the rendered frames are uint8 too). Randomness comes from torch's global generator (each loader
+    worker's own)."""
+
+    def __init__(self, dataset: Dataset, round_trip: CodecRoundTrip, batch_size: int = 64) -> None:
+        super().__init__(dataset)
+        self.probability = round_trip.probability
+        start, parts = time.perf_counter(), []
+        for first in range(0, len(dataset), batch_size):
+            frames = torch.stack([dataset[i]["frame"] for i in range(first, min(first + batch_size, len(dataset)))])
+            parts.append(((round_trip.decoded(frames) + 1) * 127.5).round().to(torch.uint8))
+        self.frames = torch.cat(parts) if parts else torch.empty(0, dtype=torch.uint8)
+        log.info("codec round trip: %d training frames precomputed in %.1f s (%.1f MB)", len(self.frames),
+                 time.perf_counter() - start, self.frames.numel() / 1e6)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        item = self.dataset[index]
+        if torch.rand(()) < self.probability:
+            item = dict(item, frame=(self.frames[index].float() / 127.5 - 1).to(item["frame"].dtype))
+        return item
 
 
 def enabled(config: Mapping[str, Any] | None) -> bool:

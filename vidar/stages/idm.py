@@ -38,25 +38,31 @@ class IDMTraining:
         return builders.build_idm(self.run.idm)
 
     @cached_property
+    def round_trip(self) -> CodecRoundTrip | None:
+        """`idm.train.codec_round_trip`: on every batch (the module's) or once per frame (the datamodule's)."""
+        return CodecRoundTrip.from_config(self.run.idm_train.codec_round_trip, self.run_dir)
+
+    @cached_property
     def module(self) -> L.LightningModule:
         from vidar.idm.module import IDMModule
 
-        optim = self.run.idm_optim
-        round_trip = CodecRoundTrip.from_config(self.run.idm_train.codec_round_trip, self.run_dir)
+        optim, round_trip = self.run.idm_optim, self.round_trip
         return IDMModule(self.model, lr=optim.lr, warmup_steps=optim.warmup_steps, weight_decay=optim.weight_decay,
                          gripper_indices=self.spec.gripper_indices, tolerances=self.spec.tolerances.tolist(),
-                         train_frames=round_trip)
+                         train_frames=round_trip if round_trip is not None and not round_trip.precompute else None)
 
     @cached_property
     def datamodule(self) -> FrameDataModule:
         run, train, d = self.run, self.run.idm_train, self.run.data
         extra = [prepare_source(source, d) for source in train.extra_data]
+        round_trip = self.round_trip
         return FrameDataModule(
             [target_source(d), *extra], height=run.clips.height, width=run.clips.width, batch_size=train.batch_size,
             num_workers=run.clips.num_workers, val_episodes=run.clips.val_episodes, stride=train.stride,
             seed=run.seed, embodiment=self.spec, augment=train.augment,
             eval_sources={name: prepare_source(source, d) for name, source in (d.get("idm_eval") or {}).items()},
             episode_cache_mb=run.clips.episode_cache_mb, val_train_episodes=train.val_train_episodes,
+            train_wrapper=round_trip.precomputed if round_trip is not None and round_trip.precompute else None,
         )
 
     def trainer(self, folder: Path) -> L.Trainer:
