@@ -5,7 +5,12 @@ term for MIDM), backward, gradient clipping at 1.0 and AdamW. Each variant is ti
 batch (`--batch` frames of `--size`, the `experiment=idm_table4` shape by default), median of `--steps`
 steps after `--warmup` steps; the last column is the variant's speed relative to the first (eager,
 contiguous NCHW, what training does today).
-Run: python bench/bench_idm_train.py [--size 72x64 --batch 16 --steps 20 --compile]
+
+`--round-trip` times instead what `idm.train.codec_round_trip` (probability 0.5) adds to a ResNet step: the
+round trip of half of every batch through a frame autoencoder of `experiment=cpu_policy`'s shape (width 16,
+8 latent channels, 2 levels; random weights cost what trained ones do), against `precompute=true`, which pays
+once for all `--frames` training frames and then reads each item's stored uint8 round trip.
+Run: python bench/bench_idm_train.py [--size 72x64 --batch 16 --steps 20 --compile | --round-trip --frames 1760]
 """
 
 from __future__ import annotations
@@ -17,7 +22,9 @@ from collections.abc import Callable
 
 import torch
 
+from vidar.backbones.frame_autoencoder import FrameAutoencoder
 from vidar.idm.base import InverseDynamics
+from vidar.idm.codec_round_trip import CodecRoundTrip
 from vidar.idm.midm import MaskedIDM
 from vidar.idm.resnet import ResNetIDM
 
@@ -52,6 +59,45 @@ def variants(make: Callable[[], InverseDynamics], compile_too: bool) -> dict[str
     return out
 
 
+class _Frames(torch.utils.data.Dataset):
+    """`n` random frames as items, the shape of a FrameDataset's."""
+
+    def __init__(self, n: int, height: int, width: int) -> None:
+        self.frames = torch.rand(n, 3, height, width) * 2 - 1
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, index: int) -> dict:
+        return {"frame": self.frames[index]}
+
+
+def round_trip_rows(height: int, width: int, batch: int, frames: int, steps: int, warmup: int) -> list[str]:
+    """Table rows: a ResNet step on rendered frames, with the batch-wise round trip, and with the precomputed one
+    (its one-off cost for `frames` frames in the last column)."""
+    torch.manual_seed(0)
+    codec = FrameAutoencoder(width=16, latent_channels=8, levels=2).eval()
+    per_batch, once = CodecRoundTrip(codec, 0.5), CodecRoundTrip(codec, 0.5, precompute=True)
+    start = time.perf_counter()
+    stored = once.precomputed(_Frames(frames, height, width))
+    precompute_s = time.perf_counter() - start
+    actions = torch.randn(batch, 14)
+    rows = []
+    plans = {"rendered frames": lambda: stored.dataset.frames[:batch],
+             "round trip on every batch": lambda: per_batch(stored.dataset.frames[:batch]),
+             "round trip precomputed": lambda: torch.stack([stored[i]["frame"] for i in range(batch)])}
+    base = None
+    for name, batch_frames in plans.items():
+        model = ResNetIDM(depth=18)
+        model.normalizer.fit(torch.randn(100, 14))
+        model.train()
+        seconds = step_seconds(model, None, actions, lambda _: model(batch_frames()), steps, warmup)
+        base = base or seconds
+        extra = f"{precompute_s:.1f} s once for {frames} frames" if name == "round trip precomputed" else "-"
+        rows.append(f"| {name} | {seconds:.3f} | {base / seconds:.2f}x | {extra} |")
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--size", default="72x64", help="aggregated frame HxW")
@@ -59,8 +105,18 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--compile", action="store_true", help="also time torch.compile (minutes of compiling)")
+    parser.add_argument("--round-trip", action="store_true", help="time the codec round trip per batch vs precomputed")
+    parser.add_argument("--frames", type=int, default=1760, help="training frames the precomputed round trip covers")
     args = parser.parse_args()
     height, width = (int(v) for v in args.size.split("x"))
+    if args.round_trip:
+        print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, ResNet-18, batch {args.batch} of "
+              f"{height}x{width}, half of it round-tripped")
+        print("| frames | step (s) | speed vs rendered frames | one-off cost |")
+        print("|---|---|---|---|")
+        for row in round_trip_rows(height, width, args.batch, args.frames, args.steps, args.warmup):
+            print(row, flush=True)
+        return
     models: dict[str, Callable[[], InverseDynamics]] = {
         "resnet (depth 18)": lambda: ResNetIDM(depth=18),
         "midm (width 16, depth 18)": lambda: MaskedIDM(width=16, depth=18),

@@ -164,3 +164,15 @@ def test_the_datamodule_wraps_training_frames_before_augmentation_and_scores_the
     assert not isinstance(plain, RoundTripFrames) and plain[0]["frame"].std() > 0
     assert data.train_actions().shape[0] == len(train_set)
     assert data.val_set[0]["frame"].std() > 0  # validation reads rendered frames
+
+
+def test_the_round_trip_bench_times_both_ways_at_tiny_size():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_idm_train", Path(__file__).parents[1] / "bench" / "bench_idm_train.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    rows = bench.round_trip_rows(16, 16, batch=2, frames=4, steps=1, warmup=0)
+    assert [row.split(" | ")[0] for row in rows] == ["| rendered frames", "| round trip on every batch",
+                                                    "| round trip precomputed"]
+    assert rows[0].split(" | ")[2] == "1.00x" and "once for 4 frames" in rows[2]
