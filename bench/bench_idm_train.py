@@ -82,17 +82,30 @@ def round_trip_rows(height: int, width: int, batch: int, frames: int, steps: int
     stored = once.precomputed(_Frames(frames, height, width))
     precompute_s = time.perf_counter() - start
     actions = torch.randn(batch, 14)
-    rows = []
     plans = {"rendered frames": lambda: stored.dataset.frames[:batch],
              "round trip on every batch": lambda: per_batch(stored.dataset.frames[:batch]),
              "round trip precomputed": lambda: torch.stack([stored[i]["frame"] for i in range(batch)])}
-    base = None
-    for name, batch_frames in plans.items():
+    models = {}
+    for name in plans:
         model = ResNetIDM(depth=18)
         model.normalizer.fit(torch.randn(100, 14))
-        model.train()
-        seconds = step_seconds(model, None, actions, lambda _: model(batch_frames()), steps, warmup)
-        base = base or seconds
+        models[name] = (model.train(), torch.optim.AdamW(model.parameters(), lr=5e-4, weight_decay=1e-2))
+    times: dict[str, list[float]] = {name: [] for name in plans}
+    for i in range(warmup + steps):  # the variants take turns step by step, so a slow spell of the host hits all
+        for name, batch_frames in plans.items():
+            model, optimizer = models[name]
+            begin = time.perf_counter()
+            loss, _ = model.loss(model(batch_frames()), actions)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            optimizer.step()
+            if i >= warmup:
+                times[name].append(time.perf_counter() - begin)
+    base = statistics.median(times["rendered frames"])
+    rows = []
+    for name in plans:
+        seconds = statistics.median(times[name])
         extra = f"{precompute_s:.1f} s once for {frames} frames" if name == "round trip precomputed" else "-"
         rows.append(f"| {name} | {seconds:.3f} | {base / seconds:.2f}x | {extra} |")
     return rows
