@@ -35,7 +35,8 @@ data:
 idm:
   train:
     max_steps: 4000        # 14-23 min on an AMD EPYC's 2 cores: with the same video model, K = 1 success 0/20 after 1,000 IDM steps, 4/20 after 4,000
-    # (with the round trip below, 4/20 -> 7/20 at 8,000 steps on another video model, but 40 min: the recipe past 100)
+    # (with the round trip below, 4/20 -> 7/20 at 8,000 steps on another video model, but 40 min: the recipe past 100; from scratch
+    # with 8,000 steps and codec_round_trip.precompute=true, K = 1 8/20 and K = 4 progress 4/20, 106 min on a slower day of the EPYC)
     codec_round_trip:      # half of each batch through the run's frozen autoencoder (trained first): with the same video model, K = 1 4/20 -> 8/20
       probability: 0.5
       latent_noise: 0.0    # 0.3 (27.4 dB round trips): 7/20
