@@ -10,8 +10,9 @@ codec's.
 
 Without latent noise the round trip is a fixed function of the frame, so `precompute` can compute it once per
 training frame before the first step (`RoundTripFrames`, one uint8 copy of the frames in memory) instead of
-encoding and decoding half of every batch: on the `experiment=cpu_policy` run that costs a few seconds once
-where the batch-wise round trip made each IDM step about 40% dearer. Each training item then takes its frame's
+encoding and decoding half of every batch: on the `experiment=cpu_policy` run that costs about 16 s once for
+its 1,760 frames, where the batch-wise round trip makes each IDM step 19-37% dearer (`bench/bench_idm_train.py
+--round-trip`, docs/results/policy.md). Each training item then takes its frame's
 round trip with probability `probability`, before the colour jitter and flip (the batch-wise round trip comes
 after them).
 
