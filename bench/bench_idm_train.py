@@ -36,14 +36,19 @@ def step_seconds(model: InverseDynamics, frames: torch.Tensor, actions: torch.Te
     times = []
     for i in range(warmup + steps):
         start = time.perf_counter()
-        loss, _ = model.loss(forward(frames), actions)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        optimizer.step()
+        train_step(model, optimizer, forward(frames), actions)
         if i >= warmup:
             times.append(time.perf_counter() - start)
     return statistics.median(times)
+
+
+def train_step(model: InverseDynamics, optimizer: torch.optim.Optimizer, output, actions: torch.Tensor) -> None:
+    """What a training step does after the forward pass: loss, backward, gradient clipping at 1.0, AdamW."""
+    loss, _ = model.loss(output, actions)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+    optimizer.step()
 
 
 def variants(make: Callable[[], InverseDynamics], compile_too: bool) -> dict[str, tuple[InverseDynamics, Callable, bool]]:
@@ -95,11 +100,7 @@ def round_trip_rows(height: int, width: int, batch: int, frames: int, steps: int
         for name, batch_frames in plans.items():
             model, optimizer = models[name]
             begin = time.perf_counter()
-            loss, _ = model.loss(model(batch_frames()), actions)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-            optimizer.step()
+            train_step(model, optimizer, model(batch_frames()), actions)
             if i >= warmup:
                 times[name].append(time.perf_counter() - begin)
     base = statistics.median(times["rendered frames"])
