@@ -30,7 +30,7 @@ def site(tmp_path, monkeypatch):
 def test_every_builtin_name_is_registered_through_vidars_own_metadata():
     assert registry.list_names("backbone") == ["hunyuan", "latent_dit", "tiny_dit", "wan22"]
     assert registry.list_names("idm") == ["midm", "resnet"]
-    assert registry.list_names("reranker") == ["action", "clip", "heuristic", "none", "progress", "random", "vlm"]
+    assert registry.list_names("reranker") == ["action", "clip", "consensus", "heuristic", "none", "progress", "random", "vlm"]
     assert registry.list_names("policy") == ["bc", "remote", "replay", "scripted", "vidar"]
     assert {e.distribution for kind in registry.GROUPS for e in registry.entries(kind).values()} == {"vidar"}
     assert registry.list_names("backbone", "t*") == ["tiny_dit"]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -10,6 +12,7 @@ from vidar.embodiment import ALOHA
 from vidar.errors import ConfigError
 from vidar.rerank import Candidates, Ranking, best_index
 from vidar.rerank.action import ActionReranker
+from vidar.rerank.consensus import ConsensusReranker
 from vidar.rerank.heuristic import HeuristicReranker
 
 T, H, W = 8, 36, 32  # 36x32 fits ALOHA's unified layout: top 24x32, wrists 12x16 each
@@ -43,7 +46,7 @@ def test_ties_go_to_the_lowest_index_and_rankings_keep_their_terms():
 
 
 def test_builder_makes_every_shipped_reranker_from_its_config(compose_config):
-    for name, cls in (("heuristic", HeuristicReranker), ("action", ActionReranker)):
+    for name, cls in (("heuristic", HeuristicReranker), ("action", ActionReranker), ("consensus", ConsensusReranker)):
         assert isinstance(builders.build_reranker(compose_config(f"reranker={name}").reranker), cls)
     none = builders.build_reranker(compose_config("reranker=none").reranker)
     assert none.max_candidates == 1
@@ -105,6 +108,29 @@ def test_action_reranker_prefers_a_smooth_trajectory_within_the_limits_and_decod
 def test_action_reranker_without_an_idm_says_what_it_needs():
     with pytest.raises(ConfigError, match="no inverse dynamics model"):
         ActionReranker().rank(candidates(moving_square(), moving_square()))
+
+
+def test_consensus_keeps_the_trajectory_the_others_agree_with_and_decodes_once():
+    decode_from_brightness.calls = 0
+    ramp = torch.linspace(-0.5, 0.5, T)[:, None, None, None].expand(T, 3, H, W).clone()
+    outlier = ramp + 0.8  # a future only this sample imagines
+    cands = candidates(outlier, ramp + 0.1, ramp - 0.1, ramp, ramp - 0.05, decode=decode_from_brightness)
+    ranking = ConsensusReranker().rank(cands)
+    assert ranking.best == 3  # the middle of the four that agree: neither the first one nor the outlier
+    agreement = [d["agreement"] for d in ranking.details]
+    assert agreement[0] == min(agreement) and all(a <= 0 for a in agreement)
+    assert decode_from_brightness.calls == 5 and cands.actions().shape == (5, T, 14)
+    twins = ConsensusReranker().rank(candidates(ramp, ramp + 0.3, decode=decode_from_brightness))
+    assert twins.scores[0] == twins.scores[1] and twins.best == 0  # K = 2: a tie, the first wins
+
+
+def test_consensus_without_joint_limits_or_an_idm_says_what_it_needs():
+    with pytest.raises(ConfigError, match="no inverse dynamics model"):
+        ConsensusReranker().rank(candidates(moving_square(), moving_square()))
+    bare = candidates(moving_square(), moving_square(), decode=decode_from_brightness)
+    bare.embodiment = dataclasses.replace(ALOHA, action_low=(), action_high=())
+    with pytest.raises(ConfigError, match="reranker 'consensus' needs the joint limits"):
+        ConsensusReranker().rank(bare)
 
 
 def test_aloha_limits_match_the_simulator():

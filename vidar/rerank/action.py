@@ -21,6 +21,17 @@ TERMS = ("velocity", "acceleration", "jerk", "limits")
 DEFAULT_WEIGHTS = {"velocity": 0.0, "acceleration": 1.0, "jerk": 1.0, "limits": 10.0}
 
 
+def joint_limits(candidates: Candidates, actions: torch.Tensor, reranker: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """The embodiment's lower and upper action limits [A], as tensors beside `actions`; a ConfigError naming
+    `reranker` when the embodiment's spec gives none."""
+    limits = candidates.embodiment.action_limits
+    if limits is None:
+        raise ConfigError(f"reranker '{reranker}' needs the joint limits of embodiment "
+                          f"'{candidates.embodiment.name}', which its spec does not give")
+    low, high = (torch.tensor(v, dtype=actions.dtype, device=actions.device) for v in limits)
+    return low, high
+
+
 class ActionReranker(Reranker):
     """Weighted smoothness and joint-limit terms of the IDM-decoded action trajectories."""
 
@@ -29,11 +40,7 @@ class ActionReranker(Reranker):
 
     def rank(self, candidates: Candidates) -> Ranking:
         actions = candidates.actions().float()  # [K, T, A]
-        limits = candidates.embodiment.action_limits
-        if limits is None:
-            raise ConfigError(f"reranker 'action' needs the joint limits of embodiment "
-                              f"'{candidates.embodiment.name}', which its spec does not give")
-        low, high = (torch.tensor(v, dtype=actions.dtype, device=actions.device) for v in limits)
+        low, high = joint_limits(candidates, actions, "action")
         scale = (high - low).clamp_min(1e-6)
         unit = actions / scale
         terms = {}
