@@ -5,7 +5,8 @@ Rows (transfer_cube, clean, `--episodes` seeds from `--seed` on; each one plain 
 command, printed before it runs, into OUT/<row>; a row whose results.json holds all `--episodes` episodes is
 reused, and one with fewer is run again, which resumes its evaluation from its episodes.jsonl):
 - vidar_k1: pi = I o G with one candidate (no test-time scaling);
-- vidar_k4_<reranker>: four candidates ranked by each of `--rerankers` (progress, heuristic, random, ...);
+- vidar_k4_<reranker>: four candidates ranked by each of `--rerankers` (progress, heuristic, random, ...), and
+  vidar_k4_<NAME> for each `--reranker-row NAME=RERANKER [OVERRIDE ...]` (a reranker with other parameters);
 - <vidar row>_replan<N>: each of those receding-horizon instead, planning again after N executed frames, for
   each N of `--replan`, <vidar row>_steps<S>, sampling with S UniPC steps, for each S of `--steps`
   (lever 5 of the issue), and <vidar row>_cfg<G>, sampling with classifier-free guidance scale G, for each G
@@ -17,9 +18,10 @@ The Vidar rows plan open loop (unless _replan<N>) with 10 UniPC steps (unless _s
 video.guidance_scale (unless _cfg<G>), as the recipe's own evaluation does. For each row the table gives success, the reward-stage rates, and the paired difference in
 success and in the highest reward stage reached against vidar_k1 on the same seeds, with a 95% bootstrap
 interval over the seeds (2,000 resamples): an interval that excludes 0 is a difference beyond the noise of
-that many episodes.
+that many episodes. It also counts the seeds each row wins (succeeds where K = 1 fails) and loses.
 
 Run: python bench/cpu_policy.py --run RUN --out DIR [--episodes 20] [--rerankers progress,heuristic,random]
+     [--reranker-row "lowest=progress reranker.params.weights={progress:-1.0,regress:0.0,plausible:0.0}"]
      [--replan 2,4] [--steps 20] [--guidance 1,4] [--idm-run r4k=IDM_RUN ...]
      [--bc-run bc10=RUN2 --bc-run bc40=RUN3 ...]
 """
@@ -43,6 +45,14 @@ def rows(args: argparse.Namespace) -> dict[str, list[str]]:
     vidar = {"vidar_k1": [*VIDAR, f"policy.run={args.run}", "policy.candidates=1", "reranker=none"]}
     for name in filter(None, args.rerankers.split(",")):
         vidar[f"vidar_k4_{name}"] = [*VIDAR, f"policy.run={args.run}", "policy.candidates=4", f"reranker={name}"]
+    for entry in args.reranker_row:
+        name, _, spec = entry.partition("=")
+        words = shlex.split(spec)
+        if not (name and words):
+            raise SystemExit(f"--reranker-row {entry!r}: give NAME=RERANKER [OVERRIDE ...], e.g. "
+                             "\"lowest=progress reranker.params.weights={progress:-1.0,regress:0.0,plausible:0.0}\"")
+        vidar[f"vidar_k4_{name}"] = [*VIDAR, f"policy.run={args.run}", "policy.candidates=4", f"reranker={words[0]}",
+                                     *words[1:]]
     variants = {"": ["policy.mode=open_loop", "policy.steps=10"]}
     for every in filter(None, args.replan.split(",")):
         variants[f"_replan{int(every)}"] = ["policy.mode=receding_horizon", f"policy.replan_every={int(every)}",
@@ -104,8 +114,8 @@ def table(done: dict[str, dict]) -> str:
         raise SystemExit("no vidar_k1 row (OUT/vidar_k1/results.json), which the others are paired against: run "
                          "the comparison without --summarize, or give the --out that holds it")
     reference = by_seed(done["vidar_k1"])
-    lines = ["| row | episodes | success | reward stages 1-4 | success - K=1 (95% CI) | max stage - K=1 (95% CI) "
-             "| clipped steps (arm joints) |", "|---|---|---|---|---|---|---|"]
+    lines = ["| row | episodes | success | reward stages 1-4 | success - K=1 (95% CI) | seeds won / lost against K=1 "
+             "| max stage - K=1 (95% CI) | clipped steps (arm joints) |", "|---|---|---|---|---|---|---|---|"]
     for name, results in done.items():
         episodes = by_seed(results)
         seeds = sorted(set(episodes) & set(reference))
@@ -118,8 +128,11 @@ def table(done: dict[str, dict]) -> str:
             mean, low, high = paired(np.array([float(episodes[s][key]) for s in seeds]),
                                      np.array([float(reference[s][key]) for s in seeds]))
             cells.append(f"{mean:+.2f} ({low:+.2f}, {high:+.2f})")
+        won = sum(bool(episodes[s]["success"]) and not reference[s]["success"] for s in seeds)
+        lost = sum(bool(reference[s]["success"]) and not episodes[s]["success"] for s in seeds)
+        record = "-" if name == "vidar_k1" or not seeds else f"{won} / {lost}"
         lines.append(f"| {name} | {results['episodes']} | {results['success_rate']:.2f} | {stages} | {cells[0]} "
-                     f"| {cells[1]} | {clipping(results['per_episode'])} |")
+                     f"| {record} | {cells[1]} | {clipping(results['per_episode'])} |")
     return "\n".join(lines)
 
 
@@ -140,6 +153,9 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--seed", type=int, default=100000)
     parser.add_argument("--rerankers", default="progress,heuristic,random")
+    parser.add_argument("--reranker-row", action="append", default=[], metavar="NAME=RERANKER [OVERRIDE ...]",
+                        help="also row vidar_k4_NAME: K = 4 with reranker=RERANKER and these eval overrides (e.g. its "
+                             "reranker.params); repeat for several")
     parser.add_argument("--replan", default="", metavar="N,M",
                         help="also every Vidar row receding-horizon, planning again after N executed frames")
     parser.add_argument("--steps", default="", metavar="S,T", help="also every Vidar row with S sampling steps")

@@ -43,7 +43,8 @@ def test_the_table_pairs_rows_by_seed_and_says_when_a_difference_is_beyond_the_n
                        "--summarize"])
     lines = {line.split(" | ")[0].strip("| "): line for line in text.splitlines()[2:]}
     assert set(lines) == {"vidar_k1", "vidar_k4_progress", "vidar_k4_random"}  # a row not run is left out
-    assert "| +0.50 (+0.25, +0.75) |" in lines["vidar_k4_progress"]  # success: 10 of 20 more, beyond the noise
+    assert "| +0.50 (+0.25, +0.75) | 10 / 0 |" in lines["vidar_k4_progress"]  # 10 of 20 more, beyond the noise
+    assert "| 0 / 0 |" in lines["vidar_k4_random"] and "| - | - | - |" in lines["vidar_k1"]
     assert "+2.00" in lines["vidar_k4_progress"].split(" | ")[-2]
     assert lines["vidar_k1"].endswith("| 600 of 8000 (40) |") and lines["vidar_k4_random"].endswith("| 0 of 8000 (0) |")
     assert lines["vidar_k4_progress"].endswith("| - |")  # results from before arm joints were counted apart
@@ -54,7 +55,11 @@ def test_bc_runs_become_named_rows_and_each_replan_step_count_guidance_or_idm_a_
     import argparse
 
     table = load().rows(argparse.Namespace(run="R", rerankers="progress", replan="2,4", steps="20", guidance="1,4.5",
-                                           idm_run=["r4k=/runs/idm"], bc_run=["bc10=/runs/a", "/runs/b"]))
+                                           idm_run=["r4k=/runs/idm"], bc_run=["bc10=/runs/a", "/runs/b"],
+                                           reranker_row=["low=progress reranker.params.weights={progress:-1.0}"]))
+    low = table["vidar_k4_low"]
+    assert low[low.index("reranker=progress") + 1] == "reranker.params.weights={progress:-1.0}"
+    assert {"policy.candidates=4", "policy.mode=open_loop"} <= set(low)
     assert table["bc10"] == ["policy=bc", "policy.run=/runs/a"] and table["bc"] == ["policy=bc", "policy.run=/runs/b"]
     assert list(table)[:2] == ["vidar_k1", "vidar_k4_progress"] and "policy.mode=open_loop" in table["vidar_k1"]
     replan = table["vidar_k4_progress_replan2"]
@@ -66,10 +71,13 @@ def test_bc_runs_become_named_rows_and_each_replan_step_count_guidance_or_idm_a_
     assert {"policy.run=R", "policy.idm_run=/runs/idm", "policy.candidates=4"} <= set(table["vidar_k4_progress_idm_r4k"])
     assert "policy.idm_run=/runs/idm" not in table["vidar_k1"]
     assert set(load().rows(argparse.Namespace(run="R", rerankers="", replan="", steps="", guidance="", idm_run=[],
-                                              bc_run=[]))) == {"vidar_k1"}
+                                              bc_run=[], reranker_row=[]))) == {"vidar_k1"}
     with pytest.raises(SystemExit, match="NAME=RUN"):
         load().rows(argparse.Namespace(run="R", rerankers="", replan="", steps="", guidance="", idm_run=["/runs/idm"],
-                                       bc_run=[]))
+                                       bc_run=[], reranker_row=[]))
+    with pytest.raises(SystemExit, match="NAME=RERANKER"):
+        load().rows(argparse.Namespace(run="R", rerankers="", replan="", steps="", guidance="", idm_run=[], bc_run=[],
+                                       reranker_row=["low="]))
 
 
 def test_the_success_curve_puts_each_evaluation_at_its_training_minutes(tmp_path, monkeypatch):
