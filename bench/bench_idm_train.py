@@ -85,6 +85,7 @@ def round_trip_rows(height: int, width: int, batch: int, frames: int, steps: int
     per_batch, once = CodecRoundTrip(codec, 0.5), CodecRoundTrip(codec, 0.5, precompute=True)
     start = time.perf_counter()
     stored = once.precomputed(_Frames(frames, height, width))
+    stored.prepare()
     precompute_s = time.perf_counter() - start
     actions = torch.randn(batch, 14)
     plans = {"rendered frames": lambda: stored.dataset.frames[:batch],

@@ -130,6 +130,11 @@ def test_the_precomputed_round_trip_stores_each_frame_once_and_draws_it_per_item
     codec, plain = _codec(), _Frames()
     decoded = CodecRoundTrip(codec, 1.0).decoded(plain.frames)
     wrapped = CodecRoundTrip(codec, 1.0, precompute=True).precomputed(plain, batch_size=16)
+    assert plain.reads == 0  # nothing is computed until prepare()
+    with pytest.raises(RuntimeError, match=r"prepare\(\) computes the round trips and must run before"):
+        wrapped[0]
+    wrapped.prepare()
+    wrapped.prepare()  # once only
     assert plain.reads == len(plain) and wrapped.frames.dtype == torch.uint8  # one pass, one uint8 copy
     assert len(wrapped) == len(plain) and plain_dataset(wrapped) is plain
     for i in (0, 17, 39):
@@ -138,6 +143,7 @@ def test_the_precomputed_round_trip_stores_each_frame_once_and_draws_it_per_item
         torch.testing.assert_close(item["frame"], decoded[i], atol=1 / 127.5, rtol=0)  # its own frame's round trip
 
     half = CodecRoundTrip(codec, 0.5, precompute=True).precomputed(plain)
+    half.prepare()
     torch.manual_seed(3)
     changed = [not torch.equal(half[i]["frame"], plain.frames[i]) for i in range(len(plain))]
     assert 8 < sum(changed) < 32  # about half of the items, drawn again on every read
@@ -152,13 +158,24 @@ def test_the_datamodule_wraps_training_frames_before_augmentation_and_scores_the
     root = tmp_path / "demos"
     ensure_synthetic_dataset(root, episodes=3, num_steps=12, seed=3, height=32, width=32)
     blank = CodecRoundTrip(_codec(), 1.0, precompute=True)
-    blank.decoded = lambda frames: torch.full_like(frames, -1.0)  # every round trip black, to see where it lands
+    decodings = []
+
+    def black(frames):  # every round trip black, to see where it lands
+        decodings.append(len(frames))
+        return torch.full_like(frames, -1.0)
+
+    blank.decoded = black
     data = FrameDataModule([{"root": str(root)}], 48, 32, batch_size=4, val_episodes=1, train_wrapper=blank.precomputed,
                            augment={"color_jitter": 0.3})
     data.setup("fit")
     train_set = data.train_sets[0]
     assert isinstance(train_set.dataset, RoundTripFrames)  # the round trip, inside the augmentation
-    frame = train_set[0]["frame"]
+    assert data.split_datasets()["train"][0]["frame"].std() > 0 and not decodings  # scoring the splits computes none
+    loader = data.train_dataloader()
+    assert sum(decodings) == len(train_set)  # the loader prepares every frame's round trip, once
+    data.train_dataloader()
+    assert sum(decodings) == len(train_set)
+    frame = next(iter(loader))["frame"][0]
     assert frame.min() == -1 and frame.max() == -1  # jitter keeps black black: the round trip came first
     plain = data.split_datasets()["train"]
     assert not isinstance(plain, RoundTripFrames) and plain[0]["frame"].std() > 0

@@ -141,6 +141,20 @@ class WrappedDataset(Dataset):
     def __len__(self) -> int:
         return len(self.dataset)
 
+    def prepare(self) -> None:
+        """One-off work before items are read (none here): `prepare_dataset` calls it on every wrapper of a stack,
+        in the main process, before a loader's workers start."""
+
+
+def prepare_dataset(dataset: Dataset) -> None:
+    """Run `prepare()` on every `WrappedDataset` around `dataset`, innermost first."""
+    wrappers = []
+    while isinstance(dataset, WrappedDataset):
+        wrappers.append(dataset)
+        dataset = dataset.dataset
+    for wrapper in reversed(wrappers):
+        wrapper.prepare()
+
 
 def plain_dataset(dataset: Dataset) -> Dataset:
     """`dataset` without any `WrappedDataset` around it."""

@@ -12,7 +12,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
-from vidar.data.augment import AugmentedDataset, FrameAugment, plain_dataset
+from vidar.data.augment import AugmentedDataset, FrameAugment, plain_dataset, prepare_dataset
 from vidar.data.clips import ClipDataset, FrameDataset, episode_cache_bytes
 from vidar.data.episode_ref import EpisodeRef
 from vidar.data.mixture import mixture_sampler
@@ -118,7 +118,10 @@ class _SourcesDataModule(L.LightningDataModule, ABC):
         )
 
     def train_dataloader(self) -> DataLoader:
-        """Shuffled clips of one source, or a size/weight-proportional mixture of several."""
+        """Shuffled clips of one source, or a size/weight-proportional mixture of several; each training
+        dataset's wrappers are prepared first (`prepare_dataset`), here in the main process."""
+        for dataset in self.train_sets:
+            prepare_dataset(dataset)
         if len(self.train_sets) == 1:
             return self._loader(self.train_sets[0], shuffle=True)
         sizes = [len(d) for d in self.train_sets]

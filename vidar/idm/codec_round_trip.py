@@ -90,7 +90,7 @@ class CodecRoundTrip:
 
     def precomputed(self, dataset: Dataset, batch_size: int = 64) -> RoundTripFrames:
         """`dataset` (items with a `frame`) wrapped so that each item takes its frame's stored round trip with
-        probability `probability`; the round trips are computed here, once."""
+        probability `probability`; the round trips are computed once, by the wrapper's `prepare()`."""
         return RoundTripFrames(dataset, self, batch_size)
 
     @torch.no_grad()
@@ -106,22 +106,34 @@ class CodecRoundTrip:
 
 class RoundTripFrames(WrappedDataset):
     """A frame dataset whose items take, with probability `round_trip.probability`, their frame's round trip
-    through `round_trip`'s autoencoder, computed for every item once here and kept as uint8 (3 * H * W bytes a
-    frame; the rendered frames are uint8 too). Randomness comes from torch's global generator (each loader
-    worker's own)."""
+    through `round_trip`'s autoencoder, computed for every item once by `prepare()` and kept as uint8 (3 * H * W
+    bytes a frame; the rendered frames are uint8 too). FrameDataModule prepares it when the training loader is
+    built, in the main process, so neither a loader worker nor a run that only scores the splits computes it.
+    Randomness comes from torch's global generator (each loader worker's own)."""
 
     def __init__(self, dataset: Dataset, round_trip: CodecRoundTrip, batch_size: int = 64) -> None:
         super().__init__(dataset)
+        self.round_trip, self.batch_size = round_trip, int(batch_size)
         self.probability = round_trip.probability
-        start, parts = time.perf_counter(), []
-        for first in range(0, len(dataset), batch_size):
-            frames = torch.stack([dataset[i]["frame"] for i in range(first, min(first + batch_size, len(dataset)))])
-            parts.append(((round_trip.decoded(frames) + 1) * 127.5).round().to(torch.uint8))
+        self.frames: Tensor | None = None
+
+    def prepare(self) -> None:
+        """Compute and store every item's round trip (once; later calls return at once)."""
+        if self.frames is not None:
+            return
+        dataset, size, start, parts = self.dataset, self.batch_size, time.perf_counter(), []
+        for first in range(0, len(dataset), size):
+            frames = torch.stack([dataset[i]["frame"] for i in range(first, min(first + size, len(dataset)))])
+            parts.append(((self.round_trip.decoded(frames) + 1) * 127.5).round().to(torch.uint8))
         self.frames = torch.cat(parts) if parts else torch.empty(0, dtype=torch.uint8)
         log.info("codec round trip: %d training frames precomputed in %.1f s (%.1f MB)", len(self.frames),
                  time.perf_counter() - start, self.frames.numel() / 1e6)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
+        if self.frames is None:
+            raise RuntimeError("RoundTripFrames: prepare() computes the round trips and must run before an item is "
+                               "read (FrameDataModule.train_dataloader() runs it; vidar.data.augment.prepare_dataset "
+                               "does it for a stack of wrappers)")
         item = self.dataset[index]
         if torch.rand(()) < self.probability:
             item = dict(item, frame=(self.frames[index].float() / 127.5 - 1).to(item["frame"].dtype))
