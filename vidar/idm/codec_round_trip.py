@@ -38,6 +38,7 @@ from vidar.backbones.frame_autoencoder import RUN_FOLDER, load_frame_autoencoder
 from vidar.checkpoints import WEIGHTS
 from vidar.data.augment import WrappedDataset
 from vidar.errors import ConfigError
+from vidar.video.io import to_uint8
 
 log = logging.getLogger(__name__)
 
@@ -124,7 +125,7 @@ class RoundTripFrames(WrappedDataset):
         dataset, size, start, parts = self.dataset, self.batch_size, time.perf_counter(), []
         for first in range(0, len(dataset), size):
             frames = torch.stack([dataset[i]["frame"] for i in range(first, min(first + size, len(dataset)))])
-            parts.append(((self.round_trip.decoded(frames) + 1) * 127.5).round().to(torch.uint8))
+            parts.append(to_uint8(self.round_trip.decoded(frames)))
         self.frames = torch.cat(parts) if parts else torch.empty(0, dtype=torch.uint8)
         log.info("codec round trip: %d training frames precomputed in %.1f s (%.1f MB)", len(self.frames),
                  time.perf_counter() - start, self.frames.numel() / 1e6)

@@ -29,6 +29,7 @@ import torch
 from vidar.errors import ConfigError, VidarError
 from vidar.rerank.base import Candidates, Ranking, Reranker
 from vidar.rerank.clip import uniform_frames
+from vidar.video.io import to_uint8
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +56,7 @@ def jpeg_data_url(frame: torch.Tensor, quality: int = 85) -> str:
     """A frame [3, H, W] in [-1, 1] as a base64 JPEG data URL."""
     from torchvision.io import encode_jpeg
 
-    pixels = ((frame.float().clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).cpu()
+    pixels = to_uint8(frame).cpu()
     data = encode_jpeg(pixels, quality=quality).numpy().tobytes()
     return "data:image/jpeg;base64," + base64.b64encode(data).decode("ascii")
 

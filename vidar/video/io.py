@@ -12,10 +12,14 @@ from torch import Tensor
 from vidar.atomic import atomic_path
 
 
+def to_uint8(pixels: Tensor) -> Tensor:
+    """Pixels in [-1, 1] (any shape, clamped) -> uint8 0..255 of the same shape, on the same device."""
+    return ((pixels.detach().float().clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8)
+
+
 def to_uint8_frames(video: Tensor) -> np.ndarray:
     """[T, 3, H, W] in [-1, 1] -> uint8 [T, H, W, 3]."""
-    frames = ((video.detach().float().clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8)
-    return frames.permute(0, 2, 3, 1).cpu().numpy()
+    return to_uint8(video).permute(0, 2, 3, 1).cpu().numpy()
 
 
 def _atomic(path: Path, write) -> Path:
