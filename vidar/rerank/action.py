@@ -14,22 +14,10 @@ from collections.abc import Mapping
 
 import torch
 
-from vidar.errors import ConfigError
-from vidar.rerank.base import Candidates, Ranking, Reranker, check_weights
+from vidar.rerank.base import Candidates, Ranking, Reranker, check_weights, joint_limits
 
 TERMS = ("velocity", "acceleration", "jerk", "limits")
 DEFAULT_WEIGHTS = {"velocity": 0.0, "acceleration": 1.0, "jerk": 1.0, "limits": 10.0}
-
-
-def joint_limits(candidates: Candidates, actions: torch.Tensor, reranker: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """The embodiment's lower and upper action limits [A], as tensors beside `actions`; a ConfigError naming
-    `reranker` when the embodiment's spec gives none."""
-    limits = candidates.embodiment.action_limits
-    if limits is None:
-        raise ConfigError(f"reranker '{reranker}' needs the joint limits of embodiment "
-                          f"'{candidates.embodiment.name}', which its spec does not give")
-    low, high = (torch.tensor(v, dtype=actions.dtype, device=actions.device) for v in limits)
-    return low, high
 
 
 class ActionReranker(Reranker):

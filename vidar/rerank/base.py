@@ -138,6 +138,17 @@ def checked_ranking(reranker: Reranker, candidates: Candidates) -> Ranking:
     return ranking
 
 
+def joint_limits(candidates: Candidates, actions: Tensor, reranker: str) -> tuple[Tensor, Tensor]:
+    """The embodiment's lower and upper action limits [A], as tensors beside `actions`; a ConfigError naming
+    `reranker` when the embodiment's spec gives none."""
+    limits = candidates.embodiment.action_limits
+    if limits is None:
+        raise ConfigError(f"reranker '{reranker}' needs the joint limits of embodiment "
+                          f"'{candidates.embodiment.name}', which its spec does not give")
+    low, high = (torch.tensor(v, dtype=actions.dtype, device=actions.device) for v in limits)
+    return low, high
+
+
 def check_weights(weights: Mapping[str, float], known: tuple[str, ...], name: str) -> dict[str, float]:
     """A reranker's term weights, refusing unknown term names."""
     unknown = sorted(set(weights) - set(known))

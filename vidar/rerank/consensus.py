@@ -15,8 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-from vidar.rerank.action import joint_limits
-from vidar.rerank.base import Candidates, Ranking, Reranker, check_weights
+from vidar.rerank.base import Candidates, Ranking, Reranker, check_weights, joint_limits
 
 TERMS = ("agreement",)
 
