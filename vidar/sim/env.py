@@ -12,6 +12,7 @@ import collections
 import logging
 import os
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 
 import mujoco
@@ -136,6 +137,19 @@ class _RewardTracking:
         return self._max_reward
 
 
+_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+"""Everything MuJoCo needs to continue a rollout bit for bit: time, qpos, qvel, act, warm start, controls, ..."""
+
+
+@dataclass(frozen=True)
+class SimSnapshot:
+    """An AlohaSim's state at one step of one episode (`AlohaSim.snapshot`), to `restore` and branch from."""
+
+    seed: int
+    physics: np.ndarray
+    counters: tuple[int, int, int, int, int]  # steps, reward, best reward, clipped steps, clipped arm steps
+
+
 class AlohaSim(_RewardTracking):
     """A gym-aloha task with seeded object poses and scenes; renders only on request."""
 
@@ -226,6 +240,26 @@ class AlohaSim(_RewardTracking):
         self._steps += 1
         self._record_reward(timestep.reward)
         return self._observation(timestep.observation, render)
+
+    def snapshot(self) -> SimSnapshot:
+        """The state now (physics, step count, rewards, clipping counts), to come back to with `restore`."""
+        if self._seed is None:
+            raise RuntimeError("AlohaSim.snapshot called before reset; call reset(seed) first")
+        m, d = self.physics.model.ptr, self.physics.data.ptr
+        state = np.empty(mujoco.mj_stateSize(m, _STATE), dtype=np.float64)
+        mujoco.mj_getState(m, d, state, _STATE)
+        counters = (self._steps, self._reward, self._max_reward, self.clipped_steps, self.clipped_arm_steps)
+        return SimSnapshot(self._seed, state, counters)
+
+    def restore(self, snapshot: SimSnapshot) -> None:
+        """Go back to `snapshot`, taken in this episode: the same actions then give the same steps, bit for bit."""
+        if snapshot.seed != self._seed:
+            raise ValueError(f"the snapshot was taken in the episode of seed {snapshot.seed}, not in this one "
+                             f"(seed {self._seed}): its scene differs; reset(seed={snapshot.seed}) first")
+        m, d = self.physics.model.ptr, self.physics.data.ptr
+        mujoco.mj_setState(m, d, snapshot.physics, _STATE)
+        mujoco.mj_forward(m, d)
+        (self._steps, self._reward, self._max_reward, self.clipped_steps, self.clipped_arm_steps) = snapshot.counters
 
     def _checked_action(self, action: np.ndarray) -> np.ndarray:
         """The action as float64 [14], finite, clipped to the bounds (counting and logging clipping).
