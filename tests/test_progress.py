@@ -144,6 +144,10 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
                          "idm.train.codec_round_trip.probability=0.5", tiny=False)
     assert cfg.reranker.name == "progress" and list(cfg.stage) == ["finetune"] and cfg.data.fps == 5
     assert cfg.backbone.name == "latent_dit"
+    # its closing evaluation: K = 1 (K = 4 did not pay, docs/results/policy.md) on 20 seeds; the progress model
+    # is still trained, for the K = 4 rows that eval and bench/rerank_oracle.py run on the same run
+    closing = compose_config("experiment=cpu_policy", tiny=False).callbacks.aloha_eval
+    assert closing.policy_factory.policy.candidates == 1 and closing.episodes == 20
     summary = train(cfg, tmp_path / "run")
     assert summary["idm"]["global_step"] == 2 and summary["progress"]["global_step"] == 2
     assert summary["autoencoder"]["global_step"] == 2

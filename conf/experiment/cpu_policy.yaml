@@ -2,12 +2,13 @@
 # The whole policy from scratch on 2 CPU cores in one resumable command (issue 24): 24 clean transfer-cube
 # demonstrations collected, a frame autoencoder, the ResNet IDM (on real frames and their round trip through the
 # autoencoder), the progress reranker's model and the tiny DiT in the autoencoder's latent space
-# (backbone=latent_dit) trained on the target only, then the Vidar policy (K = 4, progress
-# reranker, open loop) evaluated on 10 unseen seeds:
+# (backbone=latent_dit) trained on the target only, then the Vidar policy (K = 1, open loop) evaluated on 20
+# unseen seeds:
 #   python -m vidar train experiment=cpu_policy hydra.run.dir=RUN        # rerun the same line to resume
-# The run's other rows on the same seeds (docs/results/policy.md), RERANKER = none (K = 1), heuristic, random:
+# Test-time scaling on the same seeds (docs/results/policy.md), RERANKER = progress (trained by the run), heuristic,
+# consensus, action, random:
 #   python -m vidar eval policy=vidar policy.run=RUN policy.candidates=4 policy.mode=open_loop \
-#       policy.sampler=unipc policy.steps=10 reranker=RERANKER episodes=10 stop_on_success=true
+#       policy.sampler=unipc policy.steps=10 reranker=RERANKER episodes=20 stop_on_success=true
 defaults:
   - override /backbone: latent_dit   # 2.1 dB more imagined PSNR than the pixel DiT at 3,000 steps (docs/results/policy.md)
   - override /reranker: progress
@@ -56,7 +57,9 @@ callbacks:
   checkpoint:
     every_n_train_steps: 250
   aloha_eval:
-    episodes: 10
+    episodes: 20
     policy_factory:
       policy:
-        candidates: 4
+        # K = 1: on 40 paired seeds K = 4 with `progress` succeeded in 10 against K = 1's 15, and even a perfect pick
+        # among the four candidates in 13 (bench/rerank_oracle.py); K = 1 also evaluates 3.5 times faster
+        candidates: 1
