@@ -61,5 +61,5 @@ callbacks:
     policy_factory:
       policy:
         # K = 1: on 40 paired seeds K = 4 with `progress` succeeded in 10 against K = 1's 15, and even a perfect pick
-        # among the four candidates in 13 (bench/rerank_oracle.py); K = 1 also evaluates 3.5 times faster
+        # among the four candidates in 13 (bench/rerank_oracle.py); K = 1 also evaluates about 3.5 times faster
         candidates: 1
