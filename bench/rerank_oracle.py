@@ -123,45 +123,58 @@ def build(args: argparse.Namespace):
     return policy, rerankers, load_progress_model(model)
 
 
-@torch.no_grad()
-def run_episode(env, policy, rerankers: dict, progress_model, seed: int, max_steps: int) -> dict[str, Any]:
-    """One episode on the oracle's path; every plan's branch outcomes and each reranker's scores and pick."""
-    from vidar.data.clips import clip_frame_times
-    from vidar.policies.frames import to_control_rate
-    from vidar.protocol import EpisodeContext
-    from vidar.rerank.base import Candidates, checked_ranking
-    from vidar.sim.branching import try_branches
-    from vidar.sim.env import TASKS
+class OracleChoice:
+    """The Vidar policy with the oracle's pick: `act` executes every candidate's chunk in `env` (and goes back),
+    keeps the best branch, and records the plan's branch outcomes and each reranker's scores and pick."""
 
-    start = time.perf_counter()
-    instruction = TASKS[TASK]
-    observation = env.reset(seed, render=True)
-    policy.reset(EpisodeContext(TASK, seed, SPLIT, instruction))
-    times = clip_frame_times(policy.num_frames, policy.fps)
-    plans: list[dict[str, Any]] = []
-    while env.steps < max_steps and not env.success:
+    def __init__(self, policy, env, rerankers: dict, progress_model):
+        from vidar.data.clips import clip_frame_times
+
+        self.policy, self.env, self.rerankers, self.progress_model = policy, env, rerankers, progress_model
+        self.times = clip_frame_times(policy.num_frames, policy.fps)
+        self.plans: list[dict[str, Any]] = []
+
+    def reset(self, context) -> None:
+        self.plans = []
+        self.policy.reset(context)
+
+    @torch.no_grad()
+    def act(self, observation, instruction: str) -> np.ndarray:
+        from vidar.policies.frames import to_control_rate
+        from vidar.rerank.base import Candidates, checked_ranking
+        from vidar.sim.branching import try_branches
+
+        policy = self.policy
         plan = policy.plan(observation.images, instruction)
         candidates = Candidates(plan.videos, policy.observe(observation.images), instruction, policy.fps,
                                 policy.spec, decode=policy.decoder)
-        full = [to_control_rate(a.numpy(), times, policy.spec.control_hz) for a in candidates.actions()]
-        branches = try_branches(env, [a[: policy.execute_steps] for a in full], render_end=True)
+        full = [to_control_rate(a.numpy(), self.times, policy.spec.control_hz) for a in candidates.actions()]
+        branches = try_branches(self.env, [a[: policy.execute_steps] for a in full], render_end=True)
         ends = torch.stack([policy.observe(b.images) for b in branches])
-        keys = outcome_keys(branches, progress_model(ends).tolist())
+        keys = outcome_keys(branches, self.progress_model(ends).tolist())
         scores = {name: [round(float(s), 6) for s in checked_ranking(r, candidates).scores]
-                  for name, r in rerankers.items()}
+                  for name, r in self.rerankers.items()}
         chosen = oracle_pick(keys)
-        plans.append({"step": env.steps, "outcomes": keys, "oracle": chosen, "scores": scores,
-                      "picks": {name: int(np.argmax(s)) for name, s in scores.items()}})
+        self.plans.append({"step": self.env.steps, "outcomes": keys, "oracle": chosen, "scores": scores,
+                           "picks": {name: int(np.argmax(s)) for name, s in scores.items()}})
         plan.chosen, plan.actions = chosen, full[chosen]
-        chunk = policy.record(plan)
-        for i, action in enumerate(chunk):
-            observation = env.step(action, render=i == len(chunk) - 1)
-            if env.success or env.steps >= max_steps:
-                break
-    return {"seed": seed, "max_reward": int(env.max_reward_reached), "success": bool(env.success),
-            "steps": env.steps, "clipped_steps": int(env.clipped_steps),
-            "clipped_arm_steps": int(env.clipped_arm_steps), "wall_time_s": round(time.perf_counter() - start, 3),
-            "plans": plans}
+        return policy.record(plan)
+
+
+ROW = ("seed", "max_reward", "success", "steps", "clipped_steps", "clipped_arm_steps", "wall_time_s")
+
+
+def run_episode(env, oracle: OracleChoice, seed: int, max_steps: int) -> dict[str, Any]:
+    """One episode on the oracle's path, rolled out as `vidar eval` rolls out (stopping at success), with every
+    plan's branch outcomes and each reranker's scores and pick."""
+    from vidar.protocol import EpisodeContext
+    from vidar.sim.env import TASKS
+    from vidar.sim.evaluate import run_episode as rollout
+
+    instruction = TASKS[TASK]
+    row = rollout(env, oracle, EpisodeContext(TASK, seed, SPLIT, instruction), instruction, max_steps,
+                  stop_on_success=True)
+    return {**{key: row[key] for key in ROW}, "plans": oracle.plans}
 
 
 def evaluate(args: argparse.Namespace) -> tuple[dict, list[dict]]:
@@ -184,9 +197,10 @@ def evaluate(args: argparse.Namespace) -> tuple[dict, list[dict]]:
     if todo:
         policy, rerankers, progress_model = build(args)
         env = AlohaSim(TASK, split=SPLIT, max_steps=args.max_steps)
+        oracle = OracleChoice(policy, env, rerankers, progress_model)
         try:
             for seed in todo:
-                row = run_episode(env, policy, rerankers, progress_model, seed, args.max_steps)
+                row = run_episode(env, oracle, seed, args.max_steps)
                 append_journal(journal, {"settings": settings, **row})
                 finished[seed] = row
                 print(f"seed {seed}: stage {row['max_reward']}, {len(row['plans'])} plans, "
