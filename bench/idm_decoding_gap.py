@@ -10,7 +10,8 @@ recorded actions (real units):
 - imagined: the video model's sample from the clip's first frame and prompt (the policy's sampler: UniPC,
   `--steps` steps, the run's guidance and shift; `--samples` seeds per clip). The imagined future may leave
   the recorded one (the expert's motion is not the only plausible one), so this L1 is an upper bound on the
-  decoding error; every IDM reads the same imagined frames, so the IDMs' differences are paired.
+  decoding error; every IDM reads the same imagined frames, so the IDMs' differences are paired. A video model
+  trained with `video.state_conditioning` samples from each clip's first joint state too.
 The imagined frames' PSNR against the real ones is printed once. Nothing here trains; CPU threads are torch's.
 
 Run: python bench/idm_decoding_gap.py --run RUN [--idm-run rt=IDM_RUN ...] [--clips 4 --samples 1 --steps 10]
@@ -54,8 +55,9 @@ def versions(module, items: list[dict], samples: int, steps: int) -> tuple[dict[
         if codec is not None:
             out["codec"] = codec.decode(codec.encode(out["real"])).clamp(-1, 1)
         pipeline = module.pipeline(steps=steps, sampler="unipc")
+        states = torch.stack([item["qpos"][0] for item in items]) if pipeline.uses_state else None
         imagined = pipeline(real[:, 0], [item["prompt"] for item in items], real.shape[1],
-                            seeds=list(range(samples)))  # [B, K, T, 3, H, W]
+                            seeds=list(range(samples)), states=states)  # [B, K, T, 3, H, W]
     out["imagined"] = imagined[:, :, 1:].flatten(0, 2)
     error = ((out["imagined"] - real[:, 1:].repeat_interleave(samples, 0).flatten(0, 1)) ** 2).flatten(1).mean(1)
     psnr = float((10 * torch.log10(4 / error.clamp_min(1e-10))).mean())

@@ -145,7 +145,7 @@ class OracleChoice:
         from vidar.sim.branching import try_branches
 
         policy = self.policy
-        plan = policy.plan(observation.images, instruction)
+        plan = policy.plan(observation.images, instruction, observation.qpos)
         candidates = Candidates(plan.videos, policy.observe(observation.images), instruction, policy.fps,
                                 policy.spec, decode=policy.decoder)
         full = [to_control_rate(a.numpy(), self.times, policy.spec.control_hz) for a in candidates.actions()]

@@ -29,6 +29,8 @@ video:               # the shared rectified-flow LightningModule (vidar.video.mo
   sample_shift: 3.0                # at sampling (Wan: 5)
   val_samples: 1                   # clips imagined and written (mp4 + PNG) at each validation
   ema_decay: null                  # e.g. 0.999 keeps an EMA of the weights (Lightning's EMAWeightAveraging)
+  state_conditioning: false        # true: G also sees the joint state (qpos) at the first frame, as one token beside
+                                   # the prompt's (vidar.video.state); its clips must carry qpos (the target's do)
   encoding_cache: auto             # cache VAE latents + text embeddings on disk: auto (backbones with frozen
                                    # encoders: wan22, hunyuan) | true | false; keyed by backbone + data hash
   encoding_cache_dir: ${oc.env:VIDAR_CACHE,'~/.cache/vidar'}/encodings

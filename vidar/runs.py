@@ -28,6 +28,7 @@ if TYPE_CHECKING:
     from vidar.idm.base import InverseDynamics
     from vidar.video.cache import EncodingCache
     from vidar.video.module import VideoDiffusionModule
+    from vidar.video.state import StateEncoder
 
 log = logging.getLogger(__name__)
 
@@ -45,9 +46,10 @@ def resolve_device(name: str | torch.device | None) -> torch.device:
 
 
 def video_module(video: VideoSettings, optim: Optim, fps: float, backbone,
-                 encoding_cache: EncodingCache | None = None, lr_decay: str = "constant") -> VideoDiffusionModule:
+                 encoding_cache: EncodingCache | None = None, lr_decay: str = "constant",
+                 state_encoder: StateEncoder | None = None) -> VideoDiffusionModule:
     """The shared video LightningModule of a run: the `video` settings, an optimizer and its decay after the
-    warm-up, the clips' frame rate."""
+    warm-up, the clips' frame rate, and the state encoder when G conditions on the joint state."""
     from vidar.video.module import VideoDiffusionModule
 
     return VideoDiffusionModule(
@@ -55,7 +57,7 @@ def video_module(video: VideoSettings, optim: Optim, fps: float, backbone,
         timestep_sampler=video.timestep_sampler, timestep_shift=video.timestep_shift, logit_mean=video.logit_mean,
         logit_std=video.logit_std, text_dropout=video.text_dropout, guidance_scale=video.guidance_scale,
         sample_steps=video.sample_steps, sample_shift=video.sample_shift, fps=fps, val_samples=video.val_samples,
-        sampler=video.sampler, encoding_cache=encoding_cache,
+        sampler=video.sampler, encoding_cache=encoding_cache, state_encoder=state_encoder,
     )
 
 
@@ -102,10 +104,17 @@ def load_video(run: str | Path, stage: str | None = None, device: str | torch.de
     run = Path(str(run)).expanduser()
     cfg = read_config(run, "run", pretrained)
     weights = video_stage_weights(run, cfg, stage)
-    # only the keys the module needs: a run saved before vidar had other train keys (e.g. `bc`) still loads
-    video = typed(VideoSettings, as_mapping(cfg.video), "video")
+    # only the keys the module needs: a run saved before vidar had other train keys (e.g. `bc`) still loads, and
+    # one saved before `video.state_conditioning` trained without it
+    video = typed(VideoSettings, {"state_conditioning": False, **as_mapping(cfg.video)}, "video")
     optim = typed(Optim, as_mapping(cfg.backbone.get("optim")), "backbone.optim")
-    module = video_module(video, optim, cfg.data.fps, builders.build_backbone(cfg.backbone))
+    backbone = builders.build_backbone(cfg.backbone)
+    state = None
+    if video.state_conditioning:  # its statistics are buffers of the weights loaded below
+        from vidar.video.state import StateEncoder, text_token_dim
+
+        state = StateEncoder(run_embodiment(run, cfg).state_dim, text_token_dim(backbone))
+    module = video_module(video, optim, cfg.data.fps, backbone, state_encoder=state)
     load_into(module, weights, cfg.backbone)
     module.to(resolve_device(device))
     if dtype is not None:

@@ -6,6 +6,8 @@ import logging
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import torch
 from omegaconf import DictConfig
 
 from vidar import builders
@@ -51,7 +53,14 @@ def generate(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     pipeline = module.pipeline(steps=cfg.steps, guidance_scale=cfg.guidance_scale, shift=cfg.shift,
                                sampler=cfg.get("sampler"), max_batch=cfg.get("max_batch"))
     device = next(module.parameters()).device
-    videos = pipeline(first.to(device), [prompt], num_frames=cfg.num_frames or d.num_frames, seeds=seeds)[0].cpu()
+    states = None
+    if pipeline.uses_state:  # a model trained with video.state_conditioning: the joint state at the first frame
+        if episode.qpos is None:
+            raise ConfigError(f"the video model of {run} conditions on the joint state, and episode {source.label} "
+                              f"stores none; condition on an episode with qpos")
+        states = torch.as_tensor(np.asarray(episode.qpos[:1], dtype=np.float32)).to(device)
+    videos = pipeline(first.to(device), [prompt], num_frames=cfg.num_frames or d.num_frames, seeds=seeds,
+                      states=states)[0].cpu()
 
     ranking, reranker = None, builders.build_test_time_reranker(cfg.get("reranker"), str(run))
     if reranker is not None and len(seeds) > 1:

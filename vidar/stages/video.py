@@ -8,6 +8,8 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
+import numpy as np
+import torch
 
 from vidar import builders
 from vidar.backbones.base import Backbone
@@ -20,6 +22,7 @@ from vidar.stages import StageResult, build_trainer, run_stage
 from vidar.training.distributed import shards_parameters
 from vidar.training.settings import TrainSettings, VideoStage
 from vidar.video.cache import EncodingCache, backbone_key
+from vidar.video.state import StateEncoder, state_statistics, text_token_dim
 
 
 def stage_sources(run: TrainSettings, stage: VideoStage) -> list[dict[str, Any]]:
@@ -57,11 +60,31 @@ def encoding_cache(run: TrainSettings, backbone: Backbone) -> EncodingCache | No
     return EncodingCache(Path(run.video.encoding_cache_dir).expanduser(), backbone_key(node), identity=node)
 
 
-class VideoTraining:
-    """One video stage of a run, on `backbone` (shared by the stages, so each starts where the last ended)."""
+def state_encoder(run: TrainSettings, backbone: Backbone) -> StateEncoder | None:
+    """G's joint-state token (`video.state_conditioning`), standardised by the target's training states; None
+    without state conditioning."""
+    if not run.video.state_conditioning:
+        return None
+    data = video_datamodule([target_source(run.data)], run)
+    data.setup("fit")
+    episodes = [e for d in data.train_sets for e in d.store.episodes]
+    states = [e.read_signals(slice(None))[0] for e in episodes]
+    if not states or any(q is None for q in states) or len({q.shape[1] for q in states}) > 1:
+        raise ConfigError("video.state_conditioning=true needs the target's joint states (qpos) at one size in "
+                          "every training episode, and its episodes store none (or several sizes); set "
+                          "video.state_conditioning=false")
+    merged = torch.from_numpy(np.concatenate(states))
+    mean, std = state_statistics(merged)
+    return StateEncoder(merged.shape[1], text_token_dim(backbone), mean, std)
 
-    def __init__(self, run: TrainSettings, stage: VideoStage, backbone: Backbone) -> None:
-        self.run, self.stage, self.backbone = run, stage, backbone
+
+class VideoTraining:
+    """One video stage of a run, on `backbone` (shared by the stages, so each starts where the last ended) and,
+    with state conditioning, on the shared `state` encoder."""
+
+    def __init__(self, run: TrainSettings, stage: VideoStage, backbone: Backbone,
+                 state: StateEncoder | None = None) -> None:
+        self.run, self.stage, self.backbone, self.state = run, stage, backbone, state
         self.name = stage.name
 
     @property
@@ -71,11 +94,20 @@ class VideoTraining:
     @cached_property
     def module(self) -> L.LightningModule:
         return video_module(self.run.video, self.stage.optim(self.run.backbone_optim), self.run.clips.fps,
-                            self.backbone, encoding_cache(self.run, self.backbone), lr_decay=self.stage.lr_decay)
+                            self.backbone, encoding_cache(self.run, self.backbone), lr_decay=self.stage.lr_decay,
+                            state_encoder=self.state)
 
     @cached_property
     def datamodule(self) -> VideoDataModule:
-        return video_datamodule(stage_sources(self.run, self.stage), self.run)
+        data = video_datamodule(stage_sources(self.run, self.stage), self.run)
+        if self.state is not None:  # before the stage trains: a clip without qpos would fail at its first step
+            data.setup("fit")
+            if not all(d.signals for d in data.train_sets):
+                raise ConfigError(f"video.state_conditioning=true needs clips with joint states, and stage "
+                                  f"{self.name}'s carry none (a source without qpos, or robots of different "
+                                  f"state sizes); train on the target alone (stage=[finetune]) or set "
+                                  f"video.state_conditioning=false")
+        return data
 
     def trainer(self, folder: Path) -> L.Trainer:
         return build_trainer(self.run.runner, folder, self.stage.max_steps, self.run.video.ema_decay,
@@ -87,12 +119,13 @@ def train_video(run: TrainSettings, run_dir: Path) -> list[StageResult]:
     if not run.stages:
         raise ConfigError("no training stage configured; choose some with stage=[pretrain,finetune]")
     backbone = builders.build_backbone(run.backbone)
+    state = state_encoder(run, backbone)
     fresh_each_stage = shards_parameters(run.runner.trainer.get("strategy"))
     results: list[StageResult] = []
     for stage in run.stages:
         if fresh_each_stage and results:  # FSDP / ZeRO-3 left the last stage's model sharded in place
             backbone = builders.build_backbone(run.backbone)
-        training = VideoTraining(run, stage, backbone)
+        training = VideoTraining(run, stage, backbone, state)
         if fresh_each_stage and results:
             load_weights(training.module, results[-1].weights, training.identity)
         results.append(run_stage(training, run_dir / "video" / stage.name))

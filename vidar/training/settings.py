@@ -47,6 +47,7 @@ class VideoSettings:
     sample_shift: float
     val_samples: int
     ema_decay: float | None
+    state_conditioning: bool
     encoding_cache: Any = field(metadata={"choices": ("auto", True, False)})
     encoding_cache_dir: str
 

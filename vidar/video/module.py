@@ -22,12 +22,16 @@ from vidar.video.cache import EncodingCache
 from vidar.video.pipeline import VideoPipeline
 from vidar.video.io import to_uint8_frames, write_mp4, write_strip
 from vidar.video.metrics import imagined_frame_error
+from vidar.video.state import StateEncoder
 
 log = logging.getLogger(__name__)
 
 
 class VideoDiffusionModule(L.LightningModule):
     """Trains G with the rectified-flow loss; first-frame conditioning, text dropout and CFG sampling.
+
+    With a `state_encoder` (`video.state_conditioning`), G also sees the joint state at the first frame: one
+    token beside the prompt's (vidar.video.state), trained with the backbone and saved with its weights.
 
     Defaults are the paper's Wan2.2 values: AdamW (0.9, 0.999), eps 1e-8, lr 2e-5, warm-up 200,
     weight decay 0.1; sampling with shift 5, classifier-free guidance 5.
@@ -55,14 +59,16 @@ class VideoDiffusionModule(L.LightningModule):
         val_samples: int = 1,
         sample_dir: str | None = None,
         encoding_cache: EncodingCache | None = None,
+        state_encoder: StateEncoder | None = None,
     ):
         super().__init__()
         flow.sampler(sampler)  # an unknown name fails here, not at the first validation
         if lr_decay not in SCHEDULES:
             raise ConfigError(f"unknown lr_decay {lr_decay!r}; choose one of {', '.join(SCHEDULES)}")
-        self.save_hyperparameters(ignore=["backbone", "encoding_cache"])
+        self.save_hyperparameters(ignore=["backbone", "encoding_cache", "state_encoder"])
         self.backbone = backbone
         self.encoding_cache = encoding_cache
+        self.state_encoder = state_encoder
 
     # --- conditioning --------------------------------------------------------------------------
 
@@ -95,6 +101,26 @@ class VideoDiffusionModule(L.LightningModule):
             return self.backbone.encode_text(list(prompts))
         return self.encoding_cache.text(self.backbone, list(prompts), agree=self._agree())
 
+    def condition(self, prompts: Sequence[str], states: Tensor | None = None) -> TextCondition:
+        """The text condition of prompts, with the state token of each when G conditions on the joint state."""
+        text = self.encode_text(prompts)
+        if self.state_encoder is None:
+            return text
+        if states is None:
+            raise ConfigError("this video model conditions on the robot's joint state (video.state_conditioning); "
+                              "its clips must carry qpos")
+        return self.state_encoder.append(text, states)
+
+    def first_states(self, batch: dict[str, Any]) -> Tensor | None:
+        """The joint state at each clip's first frame [B, state_dim], when G conditions on it."""
+        if self.state_encoder is None:
+            return None
+        if "qpos" not in batch:
+            raise ConfigError("video.state_conditioning=true needs clips with joint states, and these carry none "
+                              "(a source without qpos, or robots of different state sizes); train on the target "
+                              "alone (stage=[finetune]) or set video.state_conditioning=false")
+        return batch["qpos"][:, 0]
+
     def _agree(self):
         """Under sharded training, how ranks agree on the number of encoder calls (every rank joins each one)."""
         if self._trainer is None or not sharded(self.trainer):
@@ -103,13 +129,14 @@ class VideoDiffusionModule(L.LightningModule):
 
     def flow_loss(self, video: Tensor, prompts: Sequence[str], t: Tensor | None = None,
                   noise: Tensor | None = None, clip_keys: Sequence[str] | None = None,
-                  generator: torch.Generator | None = None) -> Tensor:
+                  generator: torch.Generator | None = None, states: Tensor | None = None) -> Tensor:
         """Rectified-flow loss of one batch; conditioning frames are neither noised nor in the loss.
 
         Without `noise`, it is drawn from `generator` (a CPU generator, for a repeatable loss) or the global RNG.
+        `states`: the joint state at each clip's first frame, for a model that conditions on it.
         """
         latents = self.encode_video(video, clip_keys)
-        text = self.encode_text(prompts)
+        text = self.condition(prompts, states)
         if noise is None and generator is not None:
             noise = torch.randn(latents.shape, generator=generator).to(latents)
         elif noise is None:
@@ -124,7 +151,8 @@ class VideoDiffusionModule(L.LightningModule):
         return flow.flow_loss(velocity, noise, latents, self.generated_mask(latents))
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
-        loss = self.flow_loss(batch["video"], self.drop_text(batch["prompt"]), clip_keys=batch.get("clip_key"))
+        loss = self.flow_loss(batch["video"], self.drop_text(batch["prompt"]), clip_keys=batch.get("clip_key"),
+                              states=self.first_states(batch))
         require_finite_loss(loss, self.global_step, "video")
         self.log("train/loss", loss, prog_bar=True, batch_size=batch["video"].shape[0])
         return loss
@@ -134,7 +162,8 @@ class VideoDiffusionModule(L.LightningModule):
         generator = torch.Generator().manual_seed(batch_idx)
         b = video.shape[0]
         t = ((torch.arange(b) + 0.5) / b).to(video.device)  # fixed times: a comparable number each epoch
-        loss = self.flow_loss(video, batch["prompt"], t=t, clip_keys=batch.get("clip_key"), generator=generator)
+        loss = self.flow_loss(video, batch["prompt"], t=t, clip_keys=batch.get("clip_key"), generator=generator,
+                              states=self.first_states(batch))
         self.log("val/loss", loss, prog_bar=True, batch_size=b)
         if batch_idx == 0 and self.hparams.val_samples > 0 and (self.trainer.is_global_zero or sharded(self.trainer)):
             self.write_samples(batch)  # sharded weights: every rank joins the sampling's forward passes
@@ -147,7 +176,10 @@ class VideoDiffusionModule(L.LightningModule):
         total = self.trainer.max_steps if self._trainer is not None and self.trainer.max_steps > 0 else None
         if hp.lr_decay == "cosine" and total is None:
             raise ConfigError("lr_decay=cosine decays to 0 at the stage's last step: set the stage's max_steps")
-        return adamw_with_warmup(list(self.backbone.trainable_parameters()), hp.lr, hp.warmup_steps, hp.weight_decay,
+        parameters = list(self.backbone.trainable_parameters())
+        if self.state_encoder is not None:
+            parameters += list(self.state_encoder.parameters())
+        return adamw_with_warmup(parameters, hp.lr, hp.warmup_steps, hp.weight_decay,
                                  betas=tuple(hp.betas), eps=hp.eps, decay=hp.lr_decay, total_steps=total)
 
     # --- sampling ------------------------------------------------------------------------------
@@ -160,14 +192,16 @@ class VideoDiffusionModule(L.LightningModule):
             self.backbone, steps=hp.sample_steps if steps is None else steps,
             guidance_scale=hp.guidance_scale if guidance_scale is None else guidance_scale,
             shift=hp.sample_shift if shift is None else shift, sampler=sampler or hp.sampler,
-            max_batch=max_batch, precision=precision, encode_text=self.encode_text,
+            max_batch=max_batch, precision=precision, encode_text=self.encode_text, encode_state=self.state_encoder,
         )
 
     @torch.no_grad()
     def generate(self, first_frames: Tensor, prompts: Sequence[str], num_frames: int, seeds: Sequence[int] = (0,),
-                 steps: int | None = None, guidance_scale: float | None = None, shift: float | None = None) -> Tensor:
-        """Imagine videos [B, K, num_frames, 3, H, W] from first frames [B, 3, H, W] with this module's pipeline."""
-        return self.pipeline(steps, guidance_scale, shift)(first_frames, prompts, num_frames, seeds)
+                 steps: int | None = None, guidance_scale: float | None = None, shift: float | None = None,
+                 states: Tensor | None = None) -> Tensor:
+        """Imagine videos [B, K, num_frames, 3, H, W] from first frames [B, 3, H, W] (and, for a model that
+        conditions on it, the joint states [B, state_dim] there) with this module's pipeline."""
+        return self.pipeline(steps, guidance_scale, shift)(first_frames, prompts, num_frames, seeds, states=states)
 
     def write_samples(self, batch: dict[str, Any]) -> list[Path]:
         """Imagine the first `val_samples` clips of a batch; save mp4 (real | imagined), a PNG strip, and the
@@ -182,7 +216,9 @@ class VideoDiffusionModule(L.LightningModule):
         real = batch["video"][:n]
         was_training = self.training
         self.eval()
-        imagined = self.generate(real[:, 0], batch["prompt"][:n], num_frames=real.shape[1], seeds=[0])[:, 0]
+        states = self.first_states(batch)
+        imagined = self.generate(real[:, 0], batch["prompt"][:n], num_frames=real.shape[1], seeds=[0],
+                                 states=None if states is None else states[:n])[:, 0]
         self.train(was_training)
         error = imagined_frame_error(real, imagined.to(real))  # against the expert's real future frames
         self.log("val/imagined_l1", sum(error["l1"]) / len(error["l1"]), batch_size=n)

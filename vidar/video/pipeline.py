@@ -9,6 +9,7 @@ classifier-free guidance a candidate takes two), and the latents are decoded one
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -24,12 +25,21 @@ PRECISIONS = ("auto", "32", "bf16")
 TextEncoder = Callable[[Sequence[str]], TextCondition]
 
 
+class StateTokens(Protocol):
+    """What turns joint states into the condition's state token (vidar.video.state.StateEncoder)."""
+
+    state_dim: int
+
+    def append(self, text: TextCondition, state: Tensor) -> TextCondition: ...
+
+
 class VideoPipeline:
     """Imagine K candidate futures per first observation in one call, in vidar's time convention.
 
     `encode_text` defaults to the backbone's own (the LightningModule passes its cached one). Candidate k
     of every prompt starts from the noise of seeds[k], so a candidate does not depend on K, on
-    `max_batch` or on the other prompts in the batch.
+    `max_batch` or on the other prompts in the batch. With `encode_state` (a model trained with
+    `video.state_conditioning`) every call takes the joint state at each first frame, in both guidance branches.
     """
 
     def __init__(
@@ -42,6 +52,7 @@ class VideoPipeline:
         max_batch: int | None = None,
         precision: str = "auto",
         encode_text: TextEncoder | None = None,
+        encode_state: StateTokens | None = None,
     ) -> None:
         if precision not in PRECISIONS:
             raise ConfigError(f"sampling precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
@@ -54,6 +65,12 @@ class VideoPipeline:
         self.max_batch = None if max_batch is None else int(max_batch)
         self.precision = precision
         self.encode_text = encode_text or (lambda prompts: backbone.encode_text(list(prompts)))
+        self.encode_state = encode_state
+
+    @property
+    def uses_state(self) -> bool:
+        """Whether the model conditions on the joint state (every call then needs `states`)."""
+        return self.encode_state is not None
 
     @property
     def guided(self) -> bool:
@@ -73,10 +90,11 @@ class VideoPipeline:
 
     @torch.no_grad()
     def __call__(self, first_frames: Tensor, prompts: Sequence[str], num_frames: int,
-                 seeds: Sequence[int] | Sequence[Sequence[int]] = (0,)) -> Tensor:
+                 seeds: Sequence[int] | Sequence[Sequence[int]] = (0,), states: Tensor | None = None) -> Tensor:
         """Videos [B, K, num_frames, 3, H, W] in [-1, 1] from first frames [B, 3, H, W].
 
-        `seeds`: K seeds shared by every first frame, or one list of K seeds per first frame.
+        `seeds`: K seeds shared by every first frame, or one list of K seeds per first frame. `states`: the joint
+        state [B, state_dim] at each first frame, required by (and only by) a model that conditions on it.
         """
         if first_frames.dim() != 4 or first_frames.shape[1] != 3:
             raise ConfigError(f"first frames must be [B, 3, H, W], got {tuple(first_frames.shape)}")
@@ -87,6 +105,7 @@ class VideoPipeline:
         if len(rows) != b or not rows[0] or any(len(row) != len(rows[0]) for row in rows):
             raise ConfigError(f"sampling needs K >= 1 seeds, shared or one equal-length list per first frame "
                               f"({b}), got {seeds}")
+        self._check_states(states, b)
         backbone, k = self.backbone, len(rows[0])
         device = first_frames.device
         with self.autocast(device):
@@ -96,10 +115,15 @@ class VideoPipeline:
             shape = (condition.shape[1], backbone.latent_frames(num_frames), *condition.shape[3:])
             noise = flow.seeded_noise(shape, [s for row in rows for s in row], device=device, dtype=torch.float32)
             text = self.encode_text(list(prompts)).repeat_interleave(k)
-            empty = self.encode_text([""]) if self.guided else None
+            empty = self.encode_text([""]).repeat_interleave(b * k) if self.guided else None
+            if states is not None:  # the state token in both branches: an observation, like the first frame
+                rows_state = states.to(device).repeat_interleave(k, 0)
+                text = self.encode_state.append(text, rows_state)
+                empty = None if empty is None else self.encode_state.append(empty, rows_state)
             per_batch = self.candidates_per_batch(b * k)
             latents = torch.cat([
-                self._integrate(noise[i:i + per_batch], condition[i:i + per_batch], _rows(text, i, per_batch), empty)
+                self._integrate(noise[i:i + per_batch], condition[i:i + per_batch], _rows(text, i, per_batch),
+                                None if empty is None else _rows(empty, i, per_batch))
                 for i in range(0, b * k, per_batch)
             ])
             height, width = first_frames.shape[-2:]  # a backbone may pad clips to its VAE's grid
@@ -112,7 +136,7 @@ class VideoPipeline:
         """Latents of one batch of candidates: the sampler from noise to data with CFG and the first frame kept."""
         backbone, n_cond, scale = self.backbone, condition.shape[2], self.guidance_scale
         if empty is not None:
-            text = TextCondition.cat(text, empty.repeat_interleave(len(noise)))
+            text = TextCondition.cat(text, empty)
 
         def velocity(x: Tensor, t: Tensor) -> Tensor:
             times = flow.conditioned_times(t, x.shape[2], n_cond)
@@ -128,6 +152,21 @@ class VideoPipeline:
             return x
 
         return self.integrate(velocity, noise, steps=self.steps, shift=self.shift, clamp=keep_condition)
+
+
+    def _check_states(self, states: Tensor | None, b: int) -> None:
+        """States where the model needs them, one per first frame, and none where it takes none."""
+        if self.encode_state is None:
+            if states is not None:
+                raise ConfigError("joint states were given to a video model trained without state conditioning "
+                                  "(video.state_conditioning=false); leave them out")
+            return
+        if states is None:
+            raise ConfigError("this video model conditions on the robot's joint state (video.state_conditioning); "
+                              "pass the joint state at each first frame (states=[B, state_dim])")
+        if states.dim() != 2 or states.shape != (b, self.encode_state.state_dim):
+            raise ConfigError(f"states must be [B, state_dim] = [{b}, {self.encode_state.state_dim}], "
+                              f"got {tuple(states.shape)}")
 
 
 def _rows(text: TextCondition, start: int, count: int) -> TextCondition:

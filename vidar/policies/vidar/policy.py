@@ -108,7 +108,8 @@ class VidarPolicy:
         """act() for several episode streams (served robots) at once: their K candidates in one sampling call.
 
         Each entry is the chunk or the exception of that stream alone (see `policies.base.act_batch`)."""
-        plans = cls.plan_batch(policies, [o.images for o in observations], instructions)
+        plans = cls.plan_batch(policies, [o.images for o in observations], instructions,
+                               [o.qpos for o in observations])
         return [plan if isinstance(plan, Exception) else attempt(policy.record, plan)
                 for policy, plan in zip(policies, plans)]
 
@@ -184,9 +185,21 @@ class VidarPolicy:
         """Camera images {name: uint8 [H, W, 3]} -> the unified frame [3, height, width] in [-1, 1]."""
         return unified_frame(images, self.spec, self.height, self.width)
 
-    def plan(self, images: dict[str, np.ndarray], instruction: str) -> Plan:
-        """K candidates from the unified frame of `images`, the reranker's pick, its actions at 50 Hz."""
-        return unwrap(self.plan_batch([self], [images], [instruction])[0])
+    def plan(self, images: dict[str, np.ndarray], instruction: str, qpos: np.ndarray | None = None) -> Plan:
+        """K candidates from the unified frame of `images` (and the joint state `qpos`, for a video model that
+        conditions on it), the reranker's pick, its actions at 50 Hz."""
+        return unwrap(self.plan_batch([self], [images], [instruction], [qpos])[0])
+
+    def state_of(self, qpos: np.ndarray | None) -> torch.Tensor:
+        """The joint state G conditions on, float32 [state_dim]; an error without one."""
+        if qpos is None:
+            raise ConfigError("this Vidar policy's video model conditions on the joint state "
+                              "(video.state_conditioning); give the observation's qpos")
+        state = torch.as_tensor(np.asarray(qpos, dtype=np.float32)).flatten()
+        if state.numel() != self.spec.state_dim:
+            raise ConfigError(f"the observation's qpos has {state.numel()} entries; {self.spec.name} has "
+                              f"{self.spec.state_dim}")
+        return state
 
     def seeds(self) -> list[int]:
         """The K seeds of the next plan: from the scene seed and the chunk index, so episodes reproduce."""
@@ -196,8 +209,10 @@ class VidarPolicy:
     @staticmethod
     @torch.no_grad()
     def plan_batch(policies: Sequence[VidarPolicy], images: Sequence[dict[str, np.ndarray]],
-                   instructions: Sequence[str]) -> list[Plan | Exception]:
-        """One plan per policy; policies sharing a pipeline, horizon and K sample in one batched call.
+                   instructions: Sequence[str], states: Sequence[np.ndarray | None] | None = None,
+                   ) -> list[Plan | Exception]:
+        """One plan per policy; policies sharing a pipeline, horizon and K sample in one batched call. `states`:
+        each stream's joint state (qpos), which a video model trained with state conditioning needs.
 
         A stream whose frame cannot be built or whose candidates cannot be ranked gets its exception and the
         others their plans; a failed sampling call is the exception of every stream in it (sampled once)."""
@@ -207,8 +222,15 @@ class VidarPolicy:
         plans: list[Plan | Exception | None] = [None] * len(policies)
         for rows in groups.values():
             frames: dict[int, torch.Tensor] = {}
+            joints: dict[int, torch.Tensor] = {}
+            uses_state = policies[rows[0]].pipeline.uses_state
             for i in rows:
                 frame = attempt(policies[i].observe, images[i])
+                if uses_state and not isinstance(frame, Exception):
+                    joint = attempt(policies[i].state_of, None if states is None else states[i])
+                    frame = joint if isinstance(joint, Exception) else frame
+                    if not isinstance(joint, Exception):
+                        joints[i] = joint
                 if isinstance(frame, Exception):
                     plans[i] = frame
                 else:
@@ -218,11 +240,14 @@ class VidarPolicy:
                 continue
             lead = policies[rows[0]]
             observations = torch.stack([frames[i] for i in rows])
+            device = module_device(lead.pipeline.backbone)
+            joint_states = torch.stack([joints[i] for i in rows]).to(device) if uses_state else None
             start = time.perf_counter()
             try:
-                videos = lead.pipeline(observations.to(module_device(lead.pipeline.backbone)),
+                videos = lead.pipeline(observations.to(device),
                                        [build_prompt(policies[i].spec, instructions[i]) for i in rows],
-                                       lead.num_frames, [policies[i].seeds() for i in rows]).float().cpu()
+                                       lead.num_frames, [policies[i].seeds() for i in rows],
+                                       states=joint_states).float().cpu()
             except Exception as error:  # noqa: BLE001 - no single stream caused it: each one's entry
                 for i in rows:
                     plans[i] = error
