@@ -223,13 +223,14 @@ class VidarPolicy:
         for rows in groups.values():
             frames: dict[int, torch.Tensor] = {}
             joints: dict[int, torch.Tensor] = {}
-            uses_state = policies[rows[0]].pipeline.uses_state
+            uses_state = getattr(policies[rows[0]].pipeline, "uses_state", False)  # a stand-in G may not say
             for i in rows:
                 frame = attempt(policies[i].observe, images[i])
                 if uses_state and not isinstance(frame, Exception):
                     joint = attempt(policies[i].state_of, None if states is None else states[i])
-                    frame = joint if isinstance(joint, Exception) else frame
-                    if not isinstance(joint, Exception):
+                    if isinstance(joint, Exception):
+                        frame = joint
+                    else:
                         joints[i] = joint
                 if isinstance(frame, Exception):
                     plans[i] = frame
@@ -241,13 +242,13 @@ class VidarPolicy:
             lead = policies[rows[0]]
             observations = torch.stack([frames[i] for i in rows])
             device = module_device(lead.pipeline.backbone)
-            joint_states = torch.stack([joints[i] for i in rows]).to(device) if uses_state else None
+            conditions = {"states": torch.stack([joints[i] for i in rows]).to(device)} if uses_state else {}
             start = time.perf_counter()
             try:
                 videos = lead.pipeline(observations.to(device),
                                        [build_prompt(policies[i].spec, instructions[i]) for i in rows],
                                        lead.num_frames, [policies[i].seeds() for i in rows],
-                                       states=joint_states).float().cpu()
+                                       **conditions).float().cpu()
             except Exception as error:  # noqa: BLE001 - no single stream caused it: each one's entry
                 for i in rows:
                     plans[i] = error
