@@ -119,3 +119,13 @@ def test_a_state_conditioned_run_trains_generates_and_acts(run_cli, tiny_run, tm
     assert acted.returncode == 0, acted.stderr[-3000:]
     chunks = json.loads((out / "results.json").read_text())["per_episode"][0]["policy"]["chunks"]
     assert chunks and np.isfinite(chunks[0]["generation_s"])
+
+
+
+def test_a_batch_without_joint_states_is_an_error_that_names_the_fix():
+    backbone = tiny_backbone(depth=1)
+    module = VideoDiffusionModule(backbone, state_encoder=StateEncoder(14, text_token_dim(backbone)))
+    batch = {"video": torch.zeros(2, 4, 3, 48, 32), "prompt": ["a", "b"]}
+    with pytest.raises(ConfigError, match=r"carry none .*stage=\[finetune\].*state_conditioning=false"):
+        module.training_step(batch, 0)
+    assert VideoDiffusionModule(backbone).first_states(batch) is None  # without the token, no states needed

@@ -22,7 +22,7 @@ from vidar.stages import StageResult, build_trainer, run_stage
 from vidar.training.distributed import shards_parameters
 from vidar.training.settings import TrainSettings, VideoStage
 from vidar.video.cache import EncodingCache, backbone_key
-from vidar.video.state import StateEncoder, state_statistics, text_token_dim
+from vidar.video.state import NO_CLIP_STATES, StateEncoder, state_statistics, text_token_dim
 
 
 def stage_sources(run: TrainSettings, stage: VideoStage) -> list[dict[str, Any]]:
@@ -103,10 +103,7 @@ class VideoTraining:
         if self.state is not None:  # before the stage trains: a clip without qpos would fail at its first step
             data.setup("fit")
             if not all(d.signals for d in data.train_sets):
-                raise ConfigError(f"video.state_conditioning=true needs clips with joint states, and stage "
-                                  f"{self.name}'s carry none (a source without qpos, or robots of different "
-                                  f"state sizes); train on the target alone (stage=[finetune]) or set "
-                                  f"video.state_conditioning=false")
+                raise ConfigError(NO_CLIP_STATES.format(clips=f"stage {self.name}'s clips"))
         return data
 
     def trainer(self, folder: Path) -> L.Trainer:

@@ -22,7 +22,7 @@ from vidar.video.cache import EncodingCache
 from vidar.video.pipeline import VideoPipeline
 from vidar.video.io import to_uint8_frames, write_mp4, write_strip
 from vidar.video.metrics import imagined_frame_error
-from vidar.video.state import StateEncoder
+from vidar.video.state import NO_CLIP_STATES, StateEncoder
 
 log = logging.getLogger(__name__)
 
@@ -116,9 +116,7 @@ class VideoDiffusionModule(L.LightningModule):
         if self.state_encoder is None:
             return None
         if "qpos" not in batch:
-            raise ConfigError("video.state_conditioning=true needs clips with joint states, and these carry none "
-                              "(a source without qpos, or robots of different state sizes); train on the target "
-                              "alone (stage=[finetune]) or set video.state_conditioning=false")
+            raise ConfigError(NO_CLIP_STATES.format(clips="this batch's clips"))
         return batch["qpos"][:, 0]
 
     def _agree(self):

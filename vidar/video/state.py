@@ -16,6 +16,11 @@ from torch import Tensor, nn
 from vidar.backbones.base import Backbone, TextCondition
 from vidar.errors import ConfigError
 
+NO_CLIP_STATES = ("video.state_conditioning=true needs clips with joint states, and {clips} carry none (a source "
+                  "without qpos, or robots of different state sizes); train on the target alone (stage=[finetune]) "
+                  "or set video.state_conditioning=false")
+"""The error for clips without qpos under state conditioning; `clips` names them."""
+
 
 class StateEncoder(nn.Module):
     """Joint states [B, state_dim] -> one conditioning token [B, 1, token_dim].
