@@ -153,7 +153,6 @@ class VideoPipeline:
 
         return self.integrate(velocity, noise, steps=self.steps, shift=self.shift, clamp=keep_condition)
 
-
     def _check_states(self, states: Tensor | None, b: int) -> None:
         """States where the model needs them, one per first frame, and none where it takes none."""
         if self.encode_state is None:
