@@ -121,7 +121,6 @@ def test_a_state_conditioned_run_trains_generates_and_acts(run_cli, tiny_run, tm
     assert chunks and np.isfinite(chunks[0]["generation_s"])
 
 
-
 def test_a_batch_without_joint_states_is_an_error_that_names_the_fix():
     backbone = tiny_backbone(depth=1)
     module = VideoDiffusionModule(backbone, state_encoder=StateEncoder(14, text_token_dim(backbone)))
