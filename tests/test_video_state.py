@@ -128,3 +128,21 @@ def test_a_batch_without_joint_states_is_an_error_that_names_the_fix():
     with pytest.raises(ConfigError, match=r"carry none .*stage=\[finetune\].*state_conditioning=false"):
         module.training_step(batch, 0)
     assert VideoDiffusionModule(backbone).first_states(batch) is None  # without the token, no states needed
+
+
+def test_resuming_with_the_state_token_switched_is_an_error_that_names_it(compose_config, tmp_path):
+    from vidar.checkpoints import key_difference
+    from vidar.commands.train import train
+
+    stage = ("target=video", "stage=[finetune]", "callbacks.checkpoint.every_n_train_steps=1")
+    train(compose_config(*stage, "video.state_conditioning=true"), tmp_path)
+    (tmp_path / "video/finetune/weights.safetensors").unlink()  # as if the stage had been interrupted
+    last = tmp_path / "video/finetune/checkpoints/last.ckpt"
+    before = last.read_bytes()
+    with pytest.raises(ConfigError, match=r"only in the checkpoint: state_encoder\.\* \(\d+ tensors\).*"
+                                          r"the same video.state_conditioning"):
+        train(compose_config(*stage), tmp_path)
+    assert last.read_bytes() == before  # nothing was overwritten
+    assert key_difference({"a.w", "b.w"}, {"a.w", "c.w", "c.b"}) == (
+        "only in the checkpoint: b.* (1 tensor); only in the model: c.* (2 tensors)")
+    assert key_difference({"a.w"}, {"a.w"}) == ""

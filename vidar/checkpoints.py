@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import warnings
+from collections import Counter
 from pathlib import Path
 
 import torch
@@ -109,13 +110,16 @@ def checkpoint_weights(path: Path, module: torch.nn.Module, checkpoint: dict | N
     return {k.removeprefix("_forward_module."): v for k, v in weights.items()}
 
 
-def check_checkpoint(path: Path, identity: dict[str, str], checkpoint: dict | None = None) -> int:
+def check_checkpoint(path: Path, identity: dict[str, str], checkpoint: dict | None = None,
+                     module: torch.nn.Module | None = None) -> int:
     """The global step of a Lightning checkpoint of this stage; a checkpoint of another model is a ConfigError.
 
     Resuming a run folder with another backbone (or IDM, or their params) would otherwise fail deep in
     `load_state_dict` with a list of key names, or, for same-shaped models, load silently. Sharded
     checkpoints (folders) are read through their metadata file; Lightning loads them itself. `checkpoint`:
-    what `checkpoint_metadata(path)` read, when the caller has it.
+    what `checkpoint_metadata(path)` read, when the caller has it. With `module`, a checkpoint file whose
+    weights are not the module's (the same backbone, but trained with parts the module lacks or without parts
+    it has, such as `video.state_conditioning`'s state encoder) is a ConfigError too, naming those parts.
     """
     checkpoint = checkpoint_metadata(path) if checkpoint is None else checkpoint
     stored = checkpoint.get(IDENTITY_KEY)
@@ -124,7 +128,28 @@ def check_checkpoint(path: Path, identity: dict[str, str], checkpoint: dict | No
             f"{path} is a checkpoint of {stored}, not of {identity}; resume with the config that made it "
             "(same backbone / idm and params) or start a new run folder (another hydra.run.dir)"
         )
+    weights = checkpoint.get("state_dict")
+    if module is not None and isinstance(weights, dict):
+        difference = key_difference(set(weights), set(module.state_dict()))
+        if difference:
+            raise ConfigError(
+                f"{path} does not hold this model's weights ({difference}); resume with the config that made it "
+                "(e.g. the same video.state_conditioning) or start a new run folder (another hydra.run.dir)"
+            )
     return int(checkpoint.get("global_step", 0))
+
+
+def key_difference(stored: set[str], expected: set[str]) -> str:
+    """Which parts of a model one set of weight names has and the other lacks, by their first name component
+    ("only in the checkpoint: state_encoder.* (4 tensors)"); empty when the names are the same."""
+
+    def parts(keys: set[str]) -> str:
+        counts = Counter(key.split(".")[0] for key in keys)
+        return ", ".join(f"{part}.* ({n} tensor{'s' * (n > 1)})" for part, n in sorted(counts.items()))
+
+    extra, missing = stored - expected, expected - stored
+    return "; ".join(filter(None, [extra and f"only in the checkpoint: {parts(extra)}",
+                                   missing and f"only in the model: {parts(missing)}"]))
 
 
 def save_weights(

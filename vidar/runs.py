@@ -92,7 +92,7 @@ def load_into(module: torch.nn.Module, path: Path, node: DictConfig) -> None:
         load_weights(module, path, identity(node))
         return
     checkpoint = checkpoint_metadata(path)  # read once: for the identity check and (files, DeepSpeed) the weights
-    step = check_checkpoint(path, identity(node), checkpoint)
+    step = check_checkpoint(path, identity(node), checkpoint, module)
     module.load_state_dict(checkpoint_weights(path, module, checkpoint), strict=True)
     log.info("loaded %s, a stage still training (step %d)", path, step)
 

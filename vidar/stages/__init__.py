@@ -221,7 +221,7 @@ def run_stage(stage: Stage, folder: Path) -> StageResult:
         load_weights(module, weights, identity)
         return StageResult(name, folder, weights, None, -1, skipped=True)
     last = folder / LAST
-    resume_step = check_checkpoint(last, identity) if last.exists() else None
+    resume_step = check_checkpoint(last, identity, module=module) if last.exists() else None
     if resume_step is not None:
         log.info("stage %s: resuming from %s at step %d", name, last, resume_step)
     else:
