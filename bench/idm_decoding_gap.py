@@ -12,21 +12,31 @@ recorded actions (real units):
   the recorded one (the expert's motion is not the only plausible one), so this L1 is an upper bound on the
   decoding error; every IDM reads the same imagined frames, so the IDMs' differences are paired. A video model
   trained with `video.state_conditioning` samples from each clip's first joint state too.
-The imagined frames' PSNR against the real ones is printed once. Nothing here trains; CPU threads are torch's.
+The imagined frames' PSNR against the real ones is printed once. With `--against NAME=RUN` (a lever's paired
+comparison of video models: another run trained on the same data, e.g. with `video.state_conditioning`), each
+such run's video model also imagines every clip with the same seeds, and a second table gives every video
+model's PSNR and imagined L1 (decoded by `--run`'s IDM), clip by clip paired against `--run`'s: the mean
+difference over the clips with a 95% bootstrap interval. Nothing here trains; CPU threads are torch's.
 
-Run: python bench/idm_decoding_gap.py --run RUN [--idm-run rt=IDM_RUN ...] [--clips 4 --samples 1 --steps 10]
+Run: python bench/idm_decoding_gap.py --run RUN [--idm-run rt=IDM_RUN ...] [--against state=RUN_S ...]
+     [--clips 4 --samples 1 --steps 10]
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import torch
 
 from vidar.data.datamodule import VideoDataModule
 from vidar.data.sources import target_source
 from vidar.runs import load_idm, load_video, run_embodiment
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from cpu_policy import paired  # noqa: E402
 
 
 def clips(run: str, cfg, per_episode: int) -> list[dict]:
@@ -44,24 +54,41 @@ def clips(run: str, cfg, per_episode: int) -> list[dict]:
     return items
 
 
-def versions(module, items: list[dict], samples: int, steps: int) -> tuple[dict[str, torch.Tensor], float]:
-    """Frames 1..T-1 of every clip as [N, 3, H, W] per version (the imagined ones `samples` times as many, clip by
-    clip), and the imagined frames' PSNR."""
-    backbone = module.backbone
+def imagine(module, items: list[dict], samples: int, steps: int) -> torch.Tensor:
+    """Frames 1..T-1 the video model imagines from every clip's first frame (and state, when it conditions on
+    it), `samples` seeds each: [B * samples * (T - 1), 3, H, W], clip by clip."""
     real = torch.stack([item["video"] for item in items])  # [B, T, 3, H, W]
-    out = {"real": real[:, 1:].flatten(0, 1)}
-    codec = getattr(backbone, "codec", None)
     with torch.no_grad():
-        if codec is not None:
-            out["codec"] = codec.decode(codec.encode(out["real"])).clamp(-1, 1)
         pipeline = module.pipeline(steps=steps, sampler="unipc")
         states = torch.stack([item["qpos"][0] for item in items]) if pipeline.uses_state else None
         imagined = pipeline(real[:, 0], [item["prompt"] for item in items], real.shape[1],
                             seeds=list(range(samples)), states=states)  # [B, K, T, 3, H, W]
-    out["imagined"] = imagined[:, :, 1:].flatten(0, 2)
-    error = ((out["imagined"] - real[:, 1:].repeat_interleave(samples, 0).flatten(0, 1)) ** 2).flatten(1).mean(1)
-    psnr = float((10 * torch.log10(4 / error.clamp_min(1e-10))).mean())
-    return out, psnr
+    return imagined[:, :, 1:].flatten(0, 2)
+
+
+def frame_psnr(imagined: torch.Tensor, items: list[dict], samples: int) -> torch.Tensor:
+    """Each imagined frame's PSNR (dB, frames in [-1, 1]) against the real frame it stands for, in `imagine`'s
+    order."""
+    real = torch.stack([item["video"][1:] for item in items]).repeat_interleave(samples, 0).flatten(0, 1)
+    error = ((imagined - real) ** 2).flatten(1).mean(1)
+    return 10 * torch.log10(4 / error.clamp_min(1e-10))
+
+
+def versions(module, items: list[dict], samples: int, steps: int) -> tuple[dict[str, torch.Tensor], float]:
+    """Frames 1..T-1 of every clip as [N, 3, H, W] per version (the imagined ones `samples` times as many, clip by
+    clip), and the imagined frames' PSNR."""
+    out = {"real": torch.stack([item["video"][1:] for item in items]).flatten(0, 1)}
+    codec = getattr(module.backbone, "codec", None)
+    if codec is not None:
+        with torch.no_grad():
+            out["codec"] = codec.decode(codec.encode(out["real"])).clamp(-1, 1)
+    out["imagined"] = imagine(module, items, samples, steps)
+    return out, float(frame_psnr(out["imagined"], items, samples).mean())
+
+
+def imagined_actions(items: list[dict], samples: int) -> torch.Tensor:
+    """The recorded actions of frames 1..T-1, in `imagine`'s order: [B * samples * (T - 1), A]."""
+    return torch.stack([item["actions"][1:] for item in items]).float().repeat_interleave(samples, 0).flatten(0, 1)
 
 
 def measure(run: str, idms: dict[str, str], per_episode: int = 4, samples: int = 1,
@@ -74,8 +101,8 @@ def measure(run: str, idms: dict[str, str], per_episode: int = 4, samples: int =
     frames, psnr = versions(module, items, samples, steps)
     info = {"clips": len(items), "frames": items[0]["video"].shape[0], "psnr": psnr,
             "sample_s": time.perf_counter() - start}
-    actions = torch.stack([item["actions"] for item in items])[:, 1:].float()  # [B, T - 1, A]
-    targets = {version: (actions.repeat_interleave(samples, 0) if version == "imagined" else actions).flatten(0, 1)
+    actions = torch.stack([item["actions"] for item in items])[:, 1:].float().flatten(0, 1)  # [B * (T - 1), A]
+    targets = {version: imagined_actions(items, samples) if version == "imagined" else actions
                for version in frames}
     table = {}
     for name, idm_run in idms.items():
@@ -85,6 +112,38 @@ def measure(run: str, idms: dict[str, str], per_episode: int = 4, samples: int =
     return info, table
 
 
+def compare_video_models(run: str, against: dict[str, str], per_episode: int = 4, samples: int = 1,
+                         steps: int = 10) -> dict[str, dict[str, float]]:
+    """Video model name ("run" and each of `against`) -> mean imagined PSNR and L1 (decoded by `run`'s IDM) over
+    `run`'s held-out clips, and for each of `against` the paired per-clip differences against "run" with their
+    95% bootstrap intervals (`psnr_diff`, `psnr_lo`, `psnr_hi`, `l1_diff`, ...)."""
+    torch.manual_seed(0)
+    module, cfg = load_video(run, device="cpu")
+    items = clips(run, cfg, per_episode)
+    idm, _ = load_idm(run, device="cpu")
+    targets = imagined_actions(items, samples)
+    per_clip = {}
+    for name, video_run in {"run": run, **against}.items():
+        if name != "run":
+            module, other = load_video(video_run, device="cpu")
+            shape = [(c.data.num_frames, c.data.fps, c.data.height, c.data.width) for c in (cfg, other)]
+            if shape[0] != shape[1]:
+                raise SystemExit(f"--against {name}={video_run}: its clips (frames, fps, height, width) {shape[1]} "
+                                 f"are not {run}'s {shape[0]}; compare video models trained on the same clips")
+        imagined = imagine(module, items, samples, steps)
+        psnr = frame_psnr(imagined, items, samples).view(len(items), -1).mean(1)
+        l1 = (idm.predict(imagined) - targets).abs().view(len(items), -1).mean(1)
+        per_clip[name] = {"psnr": psnr.numpy(), "l1": l1.numpy()}
+    rows = {}
+    for name, scores in per_clip.items():
+        row = {"psnr": float(scores["psnr"].mean()), "l1": float(scores["l1"].mean())}
+        if name != "run":
+            for key in ("psnr", "l1"):
+                row[f"{key}_diff"], row[f"{key}_lo"], row[f"{key}_hi"] = paired(scores[key], per_clip["run"][key])
+        rows[name] = row
+    return rows
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--run", required=True, help="the run with the video model, its codec and its data")
@@ -92,7 +151,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--clips", type=int, default=4, help="evenly spread clips per held-out episode")
     parser.add_argument("--samples", type=int, default=1, help="imagined samples (seeds) per clip")
     parser.add_argument("--steps", type=int, default=10, help="UniPC sampling steps (the recipe's policy: 10)")
+    parser.add_argument("--against", action="append", default=[],
+                        help="NAME=RUN: another run's video model, imagining the same clips, paired against --run's")
     args = parser.parse_args(argv)
+    against = {}
+    for entry in args.against:
+        name, _, run = entry.partition("=")
+        if not (name and run) or name in against or name == "run":
+            raise SystemExit(f"--against {entry!r}: give NAME=RUN with a new NAME (not 'run'), RUN a run with a "
+                             "video/ stage trained on the same data")
+        against[name] = run
     idms = {"run": args.run}
     for entry in args.idm_run:
         name, _, run = entry.partition("=")
@@ -107,6 +175,19 @@ def main(argv: list[str] | None = None) -> None:
     print("|---|" + "---|" * len(versions_))
     for name, cells in table.items():
         print(f"| {name} ({idms[name]}) | " + " | ".join(f"{cells[v]:.4f}" for v in versions_) + " |")
+    if against:
+        rows = compare_video_models(args.run, against, args.clips, args.samples, args.steps)
+        print(f"\nvideo models on the same clips and seeds, imagined frames decoded by {args.run}'s IDM, paired "
+              "per clip against run (95% bootstrap interval):")
+        print("| video model | PSNR dB | L1 imagined | PSNR - run | L1 - run |\n|---|---|---|---|---|")
+        for name, row in rows.items():
+            cells = [f"{row['psnr']:.2f}", f"{row['l1']:.4f}"]
+            if name != "run":
+                cells += [f"{row['psnr_diff']:+.2f} ({row['psnr_lo']:+.2f}, {row['psnr_hi']:+.2f})",
+                          f"{row['l1_diff']:+.4f} ({row['l1_lo']:+.4f}, {row['l1_hi']:+.4f})"]
+            else:
+                cells += ["-", "-"]
+            print(f"| {name} ({({'run': args.run} | against)[name]}) | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

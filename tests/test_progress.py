@@ -162,3 +162,9 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
     info, table = bench.measure(str(tmp_path / "run"), {"run": str(tmp_path / "run")}, per_episode=2, steps=2)
     assert info["clips"] == 4 and math.isfinite(info["psnr"])  # 2 clips of each of the 2 held-out episodes
     assert list(table["run"]) == ["real", "codec", "imagined"] and all(math.isfinite(v) for v in table["run"].values())
+    # its paired comparison of video models: the same model against itself imagines the same frames, seed by seed
+    rows = bench.compare_video_models(str(tmp_path / "run"), {"same": str(tmp_path / "run")}, per_episode=2,
+                                      samples=2, steps=2)
+    assert math.isfinite(rows["run"]["psnr"]) and math.isfinite(rows["run"]["l1"])
+    assert rows["same"]["psnr"] == rows["run"]["psnr"] and rows["same"]["l1"] == rows["run"]["l1"]
+    assert (rows["same"]["psnr_diff"], rows["same"]["psnr_lo"], rows["same"]["psnr_hi"]) == (0.0, 0.0, 0.0)
