@@ -141,7 +141,7 @@ def check_checkpoint(path: Path, identity: dict[str, str], checkpoint: dict | No
 
 def key_difference(stored: set[str], expected: set[str]) -> str:
     """Which parts of a model one set of weight names has and the other lacks, by their first name component
-    ("only in the checkpoint: state_encoder.* (4 tensors)"); empty when the names are the same."""
+    ("only in the checkpoint: state_encoder.* (6 tensors)"); empty when the names are the same."""
 
     def parts(keys: set[str]) -> str:
         counts = Counter(key.split(".")[0] for key in keys)
