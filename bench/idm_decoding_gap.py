@@ -144,6 +144,17 @@ def compare_video_models(run: str, against: dict[str, str], per_episode: int = 4
     return rows
 
 
+def named_runs(entries: list[str], flag: str, taken: dict[str, str], holding: str) -> dict[str, str]:
+    """`taken` and NAME -> RUN of each NAME=RUN entry of `flag`; a NAME already used ("run" included) is refused."""
+    runs = dict(taken)
+    for entry in entries:
+        name, _, run = entry.partition("=")
+        if not (name and run) or name in runs or name == "run":
+            raise SystemExit(f"{flag} {entry!r}: give NAME=RUN with a new NAME (not 'run'), RUN a run with {holding}")
+        runs[name] = run
+    return runs
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--run", required=True, help="the run with the video model, its codec and its data")
@@ -154,19 +165,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--against", action="append", default=[],
                         help="NAME=RUN: another run's video model, imagining the same clips, paired against --run's")
     args = parser.parse_args(argv)
-    against = {}
-    for entry in args.against:
-        name, _, run = entry.partition("=")
-        if not (name and run) or name in against or name == "run":
-            raise SystemExit(f"--against {entry!r}: give NAME=RUN with a new NAME (not 'run'), RUN a run with a "
-                             "video/ stage trained on the same data")
-        against[name] = run
-    idms = {"run": args.run}
-    for entry in args.idm_run:
-        name, _, run = entry.partition("=")
-        if not (name and run) or name in idms:
-            raise SystemExit(f"--idm-run {entry!r}: give NAME=RUN with a new NAME, RUN a run with an idm/ stage")
-        idms[name] = run
+    against = named_runs(args.against, "--against", {}, "a video/ stage trained on the same data")
+    idms = named_runs(args.idm_run, "--idm-run", {"run": args.run}, "an idm/ stage")
     info, table = measure(args.run, idms, args.clips, args.samples, args.steps)
     print(f"{info['clips']} held-out clips of {info['frames']} frames, {args.samples} imagined sample(s) each: "
           f"imagined PSNR {info['psnr']:.2f} dB ({info['sample_s']:.0f} s to sample)")
