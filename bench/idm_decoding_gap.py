@@ -12,14 +12,18 @@ recorded actions (real units):
   the recorded one (the expert's motion is not the only plausible one), so this L1 is an upper bound on the
   decoding error; every IDM reads the same imagined frames, so the IDMs' differences are paired. A video model
   trained with `video.state_conditioning` samples from each clip's first joint state too.
-The imagined frames' PSNR against the real ones is printed once. With `--against NAME=RUN` (a lever's paired
+- reimagined S (one per `--reimagine S`): the clip re-imagined by the video model at strength S, as the IDM
+  trains on with `idm.train.reimagined` (`VideoPipeline.reimagine`: the clip's latents noised to the time at
+  which the sampler's last S share of its steps begins, denoised from its first frame and prompt; one seed per
+  clip). A small S keeps the clip's motion, so the recorded actions still describe it.
+Every version's PSNR against the real frames is printed once. With `--against NAME=RUN` (a lever's paired
 comparison of video models: another run trained on the same data, e.g. with `video.state_conditioning`), each
 such run's video model also imagines every clip with the same seeds, and a second table gives every video
 model's PSNR and imagined L1 (decoded by `--run`'s IDM), clip by clip paired against `--run`'s: the mean
 difference over the clips with a 95% bootstrap interval. Nothing here trains; CPU threads are torch's.
 
 Run: python bench/idm_decoding_gap.py --run RUN [--idm-run rt=IDM_RUN ...] [--against state=RUN_S ...]
-     [--clips 4 --samples 1 --steps 10]
+     [--reimagine 0.3 ...] [--clips 4 --samples 1 --steps 10]
 """
 
 from __future__ import annotations
@@ -74,16 +78,32 @@ def frame_psnr(imagined: torch.Tensor, items: list[dict], samples: int) -> torch
     return 10 * torch.log10(4 / error.clamp_min(1e-10))
 
 
-def versions(module, items: list[dict], samples: int, steps: int) -> tuple[dict[str, torch.Tensor], float]:
+def reimagine(module, items: list[dict], strength: float, steps: int) -> torch.Tensor:
+    """Frames 1..T-1 of every clip re-imagined by the video model at `strength` (seed = the clip's index), as
+    `idm.train.reimagined` makes them: [B * (T - 1), 3, H, W]."""
+    real = torch.stack([item["video"] for item in items])
+    with torch.no_grad():
+        pipeline = module.pipeline(steps=steps, sampler="unipc")
+        states = {"states": torch.stack([item["qpos"][0] for item in items])} if pipeline.uses_state else {}
+        out = pipeline.reimagine(real, [item["prompt"] for item in items], strength, list(range(len(items))), **states)
+    return out[:, 1:].flatten(0, 1)
+
+
+def versions(module, items: list[dict], samples: int, steps: int,
+             strengths: tuple[float, ...] = ()) -> tuple[dict[str, torch.Tensor], dict[str, float]]:
     """Frames 1..T-1 of every clip as [N, 3, H, W] per version (the imagined ones `samples` times as many, clip by
-    clip), and the imagined frames' PSNR."""
+    clip), and each version's mean PSNR against the real frames (the real ones left out)."""
     out = {"real": torch.stack([item["video"][1:] for item in items]).flatten(0, 1)}
     codec = getattr(module.backbone, "codec", None)
     if codec is not None:
         with torch.no_grad():
             out["codec"] = codec.decode(codec.encode(out["real"])).clamp(-1, 1)
+    for strength in strengths:
+        out[f"reimagined {strength:g}"] = reimagine(module, items, strength, steps)
     out["imagined"] = imagine(module, items, samples, steps)
-    return out, float(frame_psnr(out["imagined"], items, samples).mean())
+    psnr = {version: float(frame_psnr(frames, items, samples if version == "imagined" else 1).mean())
+            for version, frames in out.items() if version != "real"}
+    return out, psnr
 
 
 def imagined_actions(items: list[dict], samples: int) -> torch.Tensor:
@@ -91,16 +111,17 @@ def imagined_actions(items: list[dict], samples: int) -> torch.Tensor:
     return torch.stack([item["actions"][1:] for item in items]).float().repeat_interleave(samples, 0).flatten(0, 1)
 
 
-def measure(run: str, idms: dict[str, str], per_episode: int = 4, samples: int = 1,
-            steps: int = 10) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
-    """({clips, frames, psnr, sample_s}, IDM name -> version -> mean L1 of frames 1..T-1)."""
+def measure(run: str, idms: dict[str, str], per_episode: int = 4, samples: int = 1, steps: int = 10,
+            strengths: tuple[float, ...] = ()) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
+    """({clips, frames, psnr (the imagined frames'), psnr_versions (every version's), sample_s}, IDM name ->
+    version -> mean L1 of frames 1..T-1)."""
     torch.manual_seed(0)
     module, cfg = load_video(run, device="cpu")
     items = clips(run, cfg, per_episode)
     start = time.perf_counter()
-    frames, psnr = versions(module, items, samples, steps)
-    info = {"clips": len(items), "frames": items[0]["video"].shape[0], "psnr": psnr,
-            "sample_s": time.perf_counter() - start}
+    frames, psnr = versions(module, items, samples, steps, tuple(strengths))
+    info = {"clips": len(items), "frames": items[0]["video"].shape[0], "psnr": psnr["imagined"],
+            "psnr_versions": psnr, "sample_s": time.perf_counter() - start}
     actions = torch.stack([item["actions"] for item in items])[:, 1:].float().flatten(0, 1)  # [B * (T - 1), A]
     targets = {version: imagined_actions(items, samples) if version == "imagined" else actions
                for version in frames}
@@ -164,12 +185,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=int, default=10, help="UniPC sampling steps (the recipe's policy: 10)")
     parser.add_argument("--against", action="append", default=[],
                         help="NAME=RUN: another run's video model, imagining the same clips, paired against --run's")
+    parser.add_argument("--reimagine", action="append", type=float, default=[],
+                        help="S: also score the clips re-imagined at strength S (idm.train.reimagined.strength)")
     args = parser.parse_args(argv)
     against = named_runs(args.against, "--against", {}, "a video/ stage trained on the same data")
     idms = named_runs(args.idm_run, "--idm-run", {"run": args.run}, "an idm/ stage")
-    info, table = measure(args.run, idms, args.clips, args.samples, args.steps)
+    info, table = measure(args.run, idms, args.clips, args.samples, args.steps, tuple(args.reimagine))
     print(f"{info['clips']} held-out clips of {info['frames']} frames, {args.samples} imagined sample(s) each: "
           f"imagined PSNR {info['psnr']:.2f} dB ({info['sample_s']:.0f} s to sample)")
+    print("PSNR against the real frames: " + ", ".join(f"{v} {p:.2f} dB" for v, p in info["psnr_versions"].items()))
     versions_ = list(next(iter(table.values())))
     print("| IDM | " + " | ".join(f"L1 {v}" for v in versions_) + " |")
     print("|---|" + "---|" * len(versions_))

@@ -22,3 +22,13 @@ train:
     latent_noise: 0.0  # std of Gaussian noise on the normalised latents before decoding
     weights: null      # the autoencoder's weights file; null: the run's own autoencoder/weights.safetensors
     precompute: false  # true: each frame's round trip once, before training (needs latent_noise 0); false: every batch
+  reimagined:          # train on the demonstrations' clips as a trained video model renders them (vidar.idm.reimagined)
+    run: null          # a run folder with a trained video model (e.g. a finished experiment=cpu_policy run)
+    probability: 0.0   # share of the training items that take their re-imagined frame; 0 turns it off
+    strength: 0.5      # share of the sampler's steps run from the partly noised clip (1: imagined from the first frame alone)
+    steps: null        # sampler settings; null: the run's video.sample_steps / sampler / guidance_scale / sample_shift
+    sampler: null
+    guidance_scale: null
+    shift: null
+    batch_size: 8      # clips per sampling call
+    seed: 0

@@ -15,6 +15,7 @@ from vidar.data.datamodule import FrameDataModule
 from vidar.data.sources import prepare_source, target_source
 from vidar.embodiment import EmbodimentSpec
 from vidar.idm.codec_round_trip import CodecRoundTrip
+from vidar.idm.reimagined import Reimagining
 from vidar.runs import identity
 from vidar.stages import StageResult, build_trainer, run_stage
 from vidar.training.distributed import shards_parameters
@@ -43,6 +44,26 @@ class IDMTraining:
         return CodecRoundTrip.from_config(self.run.idm_train.codec_round_trip, self.run_dir)
 
     @cached_property
+    def reimagining(self) -> Reimagining | None:
+        """`idm.train.reimagined`: a trained video model's rendering of the training clips, once per frame."""
+        return Reimagining.from_config(self.run.idm_train.reimagined)
+
+    def train_wrapper(self):
+        """What wraps each plain training dataset: the precomputed codec round trip, then the re-imagined frames
+        on top (each a share of the items); None when neither is on."""
+        round_trip, reimagining = self.round_trip, self.reimagining
+        wrappers = [w for w in (round_trip.precomputed if round_trip is not None and round_trip.precompute else None,
+                                reimagining.wrap if reimagining is not None else None) if w is not None]
+        if not wrappers:
+            return None
+
+        def wrap(dataset):
+            for wrapper in wrappers:
+                dataset = wrapper(dataset)
+            return dataset
+        return wrap
+
+    @cached_property
     def module(self) -> L.LightningModule:
         from vidar.idm.module import IDMModule
 
@@ -55,14 +76,13 @@ class IDMTraining:
     def datamodule(self) -> FrameDataModule:
         run, train, d = self.run, self.run.idm_train, self.run.data
         extra = [prepare_source(source, d) for source in train.extra_data]
-        round_trip = self.round_trip
         return FrameDataModule(
             [target_source(d), *extra], height=run.clips.height, width=run.clips.width, batch_size=train.batch_size,
             num_workers=run.clips.num_workers, val_episodes=run.clips.val_episodes, stride=train.stride,
             seed=run.seed, embodiment=self.spec, augment=train.augment,
             eval_sources={name: prepare_source(source, d) for name, source in (d.get("idm_eval") or {}).items()},
             episode_cache_mb=run.clips.episode_cache_mb, val_train_episodes=train.val_train_episodes,
-            train_wrapper=round_trip.precomputed if round_trip is not None and round_trip.precompute else None,
+            train_wrapper=self.train_wrapper(),
         )
 
     def trainer(self, folder: Path) -> L.Trainer:

@@ -96,6 +96,7 @@ class IDMTrainSettings:
     extra_data: list[Any]
     augment: dict[str, Any] | None
     codec_round_trip: dict[str, Any] | None
+    reimagined: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)

@@ -119,17 +119,21 @@ def euler_sample(
     steps: int = 20,
     shift: float = 1.0,
     clamp: Callable[[Tensor, Tensor], Tensor] | None = None,
+    start_step: int = 0,
 ) -> Tensor:
     """Integrate dx/dt = v(x, t) from t = 0 (noise) to 1 (data) with Euler steps.
 
     `noise` holds every candidate in its batch axis (K seeds are one batched call).
     `clamp(x, t)` may overwrite conditioning parts of x after every step (e.g. the first frame).
+    `start_step` > 0 skips the grid's first steps: `noise` is then x at time `time_grid(steps, shift)[start_step]`
+    (a partly noised sample, `start_time`), and only the remaining `steps - start_step` steps run.
     """
+    check_start(steps, start_step)
     grid = time_grid(steps, shift, device=noise.device)
     x = noise
     if clamp is not None:
-        x = clamp(x, grid[0].expand(x.shape[0]))
-    for i in range(steps):
+        x = clamp(x, grid[start_step].expand(x.shape[0]))
+    for i in range(start_step, steps):
         t = grid[i].expand(x.shape[0])
         x = euler_step(x, velocity_fn(x, t), grid[i], grid[i + 1])
         if clamp is not None:
@@ -144,16 +148,19 @@ def unipc_sample(
     shift: float = 1.0,
     clamp: Callable[[Tensor, Tensor], Tensor] | None = None,
     order: int = 2,
+    start_step: int = 0,
 ) -> Tensor:
     """Integrate from noise to data with diffusers' UniPCMultistepScheduler (the sampler of Wan and the authors).
 
     The scheduler runs in diffusers' convention on this module's time grid (`time_grid(steps, shift)`,
     given to it as sigma = 1 - t, so the shift is applied once): each of its steps asks our velocity at
-    t = 1 - sigma and receives it as diffusers' flow prediction, noise - data.
+    t = 1 - sigma and receives it as diffusers' flow prediction, noise - data. `start_step` as for `euler_sample`:
+    the scheduler then runs on the grid's last `steps - start_step` steps only.
     """
     from diffusers import UniPCMultistepScheduler
 
-    grid = time_grid(steps, shift, device="cpu")
+    check_start(steps, start_step)
+    grid = time_grid(steps, shift, device="cpu")[start_step:]
     scheduler = UniPCMultistepScheduler(prediction_type="flow_prediction", use_flow_sigmas=True, flow_shift=1.0,
                                         solver_order=order, final_sigmas_type="zero")
     scheduler.set_timesteps(sigmas=to_diffusers_sigma(grid[:-1]).numpy(), device=noise.device)
@@ -166,6 +173,18 @@ def unipc_sample(
             t_next = from_diffusers_sigma(scheduler.sigmas[i + 1]).to(noise.device, torch.float32)
             x = clamp(x, t_next.expand(x.shape[0]))
     return x
+
+
+def check_start(steps: int, start_step: int) -> None:
+    """A sampler's `start_step` must leave at least one of its `steps` to run."""
+    if not 0 <= int(start_step) < int(steps):
+        raise ConfigError(f"start_step={start_step} must be in [0, steps={steps}): at least one sampling step runs")
+
+
+def start_time(steps: int, shift: float, start_step: int) -> float:
+    """The time a sample has when a sampler starts at `start_step` of its `steps` (0: pure noise)."""
+    check_start(steps, start_step)
+    return float(time_grid(steps, shift)[start_step])
 
 
 SAMPLERS: dict[str, Callable[..., Tensor]] = {"euler": euler_sample, "unipc": unipc_sample}

@@ -131,9 +131,53 @@ class VideoPipeline:
         video = video.clamp(-1, 1)[:, :num_frames, :, :height, :width]
         return video.reshape(b, k, *video.shape[1:])
 
+    @torch.no_grad()
+    def reimagine(self, clips: Tensor, prompts: Sequence[str], strength: float, seeds: Sequence[int],
+                  states: Tensor | None = None) -> Tensor:
+        """Real clips [B, T, 3, H, W] in [-1, 1] re-imagined by the model: each clip's latents are noised to the
+        time at which the sampler's last `strength` share of its steps begins (`round(strength * steps)` steps;
+        diffusers' img2img convention), then denoised from there with the first frame kept, as in `__call__`.
+
+        Strength 1 imagines from noise and the first frame alone (what the policy sees); a small strength keeps
+        the clip's motion and gives it the model's own rendering. One seed per clip. Returns [B, T, 3, H, W].
+        """
+        if clips.dim() != 5 or clips.shape[2] != 3:
+            raise ConfigError(f"clips must be [B, T, 3, H, W], got {tuple(clips.shape)}")
+        b, num_frames = clips.shape[:2]
+        if len(prompts) != b or len(seeds) != b:
+            raise ConfigError(f"{len(prompts)} prompts and {len(seeds)} seeds for {b} clips; give one of each per clip")
+        run = round(float(strength) * self.steps)
+        if not 0 < float(strength) <= 1 or run < 1:
+            raise ConfigError(f"strength={strength} must be in (0, 1] and leave at least one of the {self.steps} "
+                              f"sampling steps to run (strength >= {0.5 / self.steps:.3g})")
+        self._check_states(states, b)
+        backbone, start_step = self.backbone, self.steps - run
+        device = clips.device
+        with self.autocast(device):
+            latents = backbone.encode(clips).float()  # [B, C, T', h, w]
+            condition = latents[:, :, :backbone.condition_latent_frames]
+            noise = flow.seeded_noise(latents.shape[1:], list(seeds), device=device, dtype=torch.float32)
+            t0 = torch.full((b,), flow.start_time(self.steps, self.shift, start_step), device=device)
+            text = self.encode_text(list(prompts))
+            empty = self.encode_text([""]).repeat_interleave(b) if self.guided else None
+            if states is not None:
+                text = self.encode_state.append(text, states.to(device))
+                empty = None if empty is None else self.encode_state.append(empty, states.to(device))
+            per_batch = self.candidates_per_batch(b)
+            start = flow.interpolate(noise, latents, t0)
+            out = torch.cat([
+                self._integrate(start[i:i + per_batch], condition[i:i + per_batch], _rows(text, i, per_batch),
+                                None if empty is None else _rows(empty, i, per_batch), start_step)
+                for i in range(0, b, per_batch)
+            ])
+            height, width = clips.shape[-2:]
+            video = torch.cat([backbone.decode(out[i:i + 1]).float() for i in range(len(out))])
+        return video.clamp(-1, 1)[:, :num_frames, :, :height, :width]
+
     def _integrate(self, noise: Tensor, condition: Tensor, text: TextCondition,
-                   empty: TextCondition | None) -> Tensor:
-        """Latents of one batch of candidates: the sampler from noise to data with CFG and the first frame kept."""
+                   empty: TextCondition | None, start_step: int = 0) -> Tensor:
+        """Latents of one batch of candidates: the sampler from noise (or, from `start_step`, a partly noised
+        sample) to data with CFG and the first frame kept."""
         backbone, n_cond, scale = self.backbone, condition.shape[2], self.guidance_scale
         if empty is not None:
             text = TextCondition.cat(text, empty)
@@ -151,7 +195,8 @@ class VideoPipeline:
             x[:, :, :n_cond] = condition
             return x
 
-        return self.integrate(velocity, noise, steps=self.steps, shift=self.shift, clamp=keep_condition)
+        return self.integrate(velocity, noise, steps=self.steps, shift=self.shift, clamp=keep_condition,
+                              start_step=start_step)
 
     def _check_states(self, states: Tensor | None, b: int) -> None:
         """States where the model needs them, one per first frame, and none where it takes none."""
