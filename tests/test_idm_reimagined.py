@@ -16,6 +16,7 @@ from vidar.data.formats import open_episodes
 from vidar.data.synthetic import ensure_synthetic_dataset
 from vidar.errors import ConfigError, DataError
 from vidar.idm.reimagined import Reimagining, ReimaginedFrames, check_config
+from vidar.stages.idm import load_reimagining, require_video_run
 from vidar.video import flow
 from vidar.backbones.tiny_dit import TinyDiT
 from vidar.video.pipeline import VideoPipeline
@@ -150,7 +151,7 @@ def test_each_training_frame_takes_its_own_reimagined_version(tmp_path):
 def test_the_config_is_checked_with_the_fix(tmp_path):
     check_config(None)
     check_config({"probability": 0.0, "run": None})
-    assert Reimagining.from_config({"probability": 0.0}) is None
+    assert load_reimagining({"probability": 0.0}) is None
     with pytest.raises(ConfigError, match=r"unknown keys \['noise'\]"):
         check_config({"probability": 0.5, "noise": 1})
     with pytest.raises(ConfigError, match=r"probability=1.5 must be in \(0, 1\]"):
@@ -160,15 +161,15 @@ def test_the_config_is_checked_with_the_fix(tmp_path):
     with pytest.raises(ConfigError, match="needs `run`, a run folder with a trained video model"):
         check_config({"probability": 0.5, "strength": 0.5, "run": None})
     with pytest.raises(ConfigError, match="is not a vidar run folder"):
-        check_config({"probability": 0.5, "strength": 0.5, "run": str(tmp_path)})
+        require_video_run({"probability": 0.5, "strength": 0.5, "run": str(tmp_path)})
 
 
 def test_an_idm_trains_on_a_tiny_runs_reimagined_clips(compose_config, tiny_run, tmp_path, caplog):
     cfg = compose_config("target=idm", f"idm.train.reimagined.run={tiny_run}", "idm.train.reimagined.probability=1.0",
                          "idm.train.reimagined.strength=0.5")
-    reimagining = Reimagining.from_config(cfg.idm.train.reimagined)
-    assert reimagining.pipeline.steps == 2 and reimagining.num_frames == 4  # the run's sampling and clips
-    data = FrameDataModule([{"root": cfg.data.root}], 48, 32, batch_size=4, stride=4, train_wrapper=reimagining.wrap)
+    loaded = load_reimagining(cfg.idm.train.reimagined)
+    assert loaded.pipeline.steps == 2 and loaded.num_frames == 4  # the run's sampling and clips
+    data = FrameDataModule([{"root": cfg.data.root}], 48, 32, batch_size=4, stride=4, train_wrapper=loaded.wrap)
     data.setup("fit")
     wrapped = data.train_sets[0]
     wrapped.prepare()

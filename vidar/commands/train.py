@@ -19,11 +19,10 @@ from vidar.data.sources import target_embodiment
 from vidar.embodiment import EmbodimentSpec, is_simulator
 from vidar.errors import ConfigError
 from vidar.idm.codec_round_trip import require_codec
-from vidar.idm.reimagined import check_config as check_reimagined
 from vidar.runs import EMBODIMENT_RECORD
 from vidar.stages.autoencoder import train_autoencoder
 from vidar.stages.bc import train_bc
-from vidar.stages.idm import train_idm
+from vidar.stages.idm import require_video_run, train_idm
 from vidar.stages.progress import train_progress
 from vidar.stages.video import train_video
 from vidar.training.distributed import require_strategy
@@ -133,7 +132,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     if checked.target in ("idm", "all"):  # the IDM's codec round trip: this run's autoencoder, trained first, or a file
         require_codec(checked.idm_train.codec_round_trip, run_dir,
                       trained_first=checked.target == "all" and checked.autoencoder is not None)
-        check_reimagined(checked.idm_train.reimagined)  # its video run must exist now: it is not trained here
+        require_video_run(checked.idm_train.reimagined)  # its video run must exist now: it is not trained here
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     run_dir.mkdir(parents=True, exist_ok=True)
     spec = target_embodiment(cfg.data)  # collects the target's episodes first when they are missing

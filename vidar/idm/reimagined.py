@@ -27,7 +27,6 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Mapping
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -51,7 +50,8 @@ def enabled(config: Mapping[str, Any] | None) -> bool:
 
 
 def check_config(config: Mapping[str, Any] | None) -> None:
-    """Raise ConfigError for unknown keys, a probability or strength out of range, or a missing video run."""
+    """Raise ConfigError for unknown keys, a probability or strength out of range, or no video run named (the
+    run folder itself is checked where runs are read: `vidar.stages.idm.require_video_run`)."""
     unknown = sorted(set(config or {}) - set(KEYS))
     if unknown:
         raise ConfigError(f"idm.train.reimagined has unknown keys {unknown}; allowed: {', '.join(KEYS)}")
@@ -66,13 +66,6 @@ def check_config(config: Mapping[str, Any] | None) -> None:
     if not config.get("run"):
         raise ConfigError("idm.train.reimagined needs `run`, a run folder with a trained video model (e.g. a "
                           "finished experiment=cpu_policy run); or set idm.train.reimagined.probability=0")
-    from vidar.runs import read_config, video_stage_weights
-
-    run = Path(str(config["run"])).expanduser()
-    if not (run / "config.yaml").is_file():
-        raise ConfigError(f"idm.train.reimagined.run={run} is not a vidar run folder (no config.yaml); give a "
-                          "run trained with target=video or target=all")
-    video_stage_weights(run, read_config(run))  # names the stages with weights when there are none
 
 
 class Reimagining:
@@ -88,14 +81,9 @@ class Reimagining:
         self.batch_size, self.seed = max(1, int(batch_size)), int(seed)
 
     @classmethod
-    def from_config(cls, config: Mapping[str, Any] | None) -> Reimagining | None:
-        """The re-imagining `idm.train.reimagined` asks for (the video model loaded on the CPU); None when off."""
-        check_config(config)
-        if not enabled(config):
-            return None
-        from vidar.runs import load_video
-
-        module, cfg = load_video(config["run"], device="cpu")
+    def from_run(cls, config: Mapping[str, Any], module, cfg) -> Reimagining:
+        """The re-imagining `idm.train.reimagined` (`config`) asks for, with the video run's loaded module and
+        config (`vidar.stages.idm.reimagining` loads them)."""
         pipeline = module.pipeline(steps=config.get("steps"), guidance_scale=config.get("guidance_scale"),
                                    shift=config.get("shift"), sampler=config.get("sampler"))
         return cls(pipeline, int(cfg.data.num_frames), float(cfg.data.fps), int(cfg.data.height),

@@ -14,9 +14,10 @@ from vidar.checkpoints import load_weights
 from vidar.data.datamodule import FrameDataModule
 from vidar.data.sources import prepare_source, target_source
 from vidar.embodiment import EmbodimentSpec
+from vidar.errors import ConfigError
 from vidar.idm.codec_round_trip import CodecRoundTrip
-from vidar.idm.reimagined import Reimagining
-from vidar.runs import identity
+from vidar.idm.reimagined import Reimagining, check_config, enabled
+from vidar.runs import identity, load_video, read_config, video_stage_weights
 from vidar.stages import StageResult, build_trainer, run_stage
 from vidar.training.distributed import shards_parameters
 from vidar.training.settings import TrainSettings
@@ -46,7 +47,7 @@ class IDMTraining:
     @cached_property
     def reimagining(self) -> Reimagining | None:
         """`idm.train.reimagined`: a trained video model's rendering of the training clips, once per frame."""
-        return Reimagining.from_config(self.run.idm_train.reimagined)
+        return load_reimagining(self.run.idm_train.reimagined)
 
     def train_wrapper(self):
         """What wraps each plain training dataset: the precomputed codec round trip, then the re-imagined frames
@@ -87,6 +88,27 @@ class IDMTraining:
 
     def trainer(self, folder: Path) -> L.Trainer:
         return build_trainer(self.run.runner, folder, self.run.idm_train.max_steps, model=self.model)
+
+
+def require_video_run(config) -> None:
+    """Raise ConfigError when `idm.train.reimagined` is on but its `run` is no run folder with video weights."""
+    check_config(config)
+    if not enabled(config):
+        return
+    run = Path(str(config["run"])).expanduser()
+    if not (run / "config.yaml").is_file():
+        raise ConfigError(f"idm.train.reimagined.run={run} is not a vidar run folder (no config.yaml); give a "
+                          "run trained with target=video or target=all")
+    video_stage_weights(run, read_config(run))  # names the stages with weights when there are none
+
+
+def load_reimagining(config) -> Reimagining | None:
+    """The re-imagining `idm.train.reimagined` asks for, its run's video model loaded on the CPU; None when off."""
+    require_video_run(config)
+    if not enabled(config):
+        return None
+    module, cfg = load_video(config["run"], device="cpu")
+    return Reimagining.from_run(config, module, cfg)
 
 
 def train_idm(run: TrainSettings, run_dir: Path, spec: EmbodimentSpec) -> StageResult:
