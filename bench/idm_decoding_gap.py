@@ -3,8 +3,9 @@ model's codec, and the frames the video model imagines from each clip's first fr
 
 For each held-out clip of the run's target data (the run's `data.val_episodes` last episodes, `--clips` evenly
 spread clips each, the run's clip length and frame rate), every IDM (`--idm-run NAME=RUN`; the run's own as
-`run`) predicts the action of frames 1..T-1 of three versions of the clip, scored by mean L1 against the
-recorded actions (real units):
+`run`) predicts the action of frames 1..T-1 of each version of the clip, scored by mean L1 against the
+recorded actions (real units; each other IDM's imagined L1 is also paired clip by clip against the run's IDM,
+with a 95% bootstrap interval):
 - real: the rendered frames;
 - codec: decode(encode(frame)) through the latent backbone's frozen autoencoder (absent for a pixel backbone);
 - imagined: the video model's sample from the clip's first frame and prompt (the policy's sampler: UniPC,
@@ -114,7 +115,8 @@ def imagined_actions(items: list[dict], samples: int) -> torch.Tensor:
 def measure(run: str, idms: dict[str, str], per_episode: int = 4, samples: int = 1, steps: int = 10,
             strengths: tuple[float, ...] = ()) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
     """({clips, frames, psnr (the imagined frames'), psnr_versions (every version's), sample_s}, IDM name ->
-    version -> mean L1 of frames 1..T-1)."""
+    version -> mean L1 of frames 1..T-1; each IDM but the run's also has `imagined - run`, its imagined L1 minus
+    the run's IDM's, clip by clip: (mean, 95% bootstrap low, high))."""
     torch.manual_seed(0)
     module, cfg = load_video(run, device="cpu")
     items = clips(run, cfg, per_episode)
@@ -125,11 +127,15 @@ def measure(run: str, idms: dict[str, str], per_episode: int = 4, samples: int =
     actions = torch.stack([item["actions"] for item in items])[:, 1:].float().flatten(0, 1)  # [B * (T - 1), A]
     targets = {version: imagined_actions(items, samples) if version == "imagined" else actions
                for version in frames}
-    table = {}
+    table, per_clip = {}, {}
     for name, idm_run in idms.items():
         model, _ = load_idm(idm_run, device="cpu")
-        table[name] = {version: float((model.predict(batch) - targets[version]).abs().mean())
-                       for version, batch in frames.items()}
+        per_clip[name] = {version: (model.predict(batch) - targets[version]).abs().view(len(items), -1).mean(1).numpy()
+                          for version, batch in frames.items()}
+        table[name] = {version: float(errors.mean()) for version, errors in per_clip[name].items()}
+    for name in table:
+        if name != "run":  # each other IDM against the run's, clip by clip on the same frames
+            table[name]["imagined - run"] = paired(per_clip[name]["imagined"], per_clip["run"]["imagined"])
     return info, table
 
 
@@ -194,11 +200,16 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{info['clips']} held-out clips of {info['frames']} frames, {args.samples} imagined sample(s) each: "
           f"imagined PSNR {info['psnr']:.2f} dB ({info['sample_s']:.0f} s to sample)")
     print("PSNR against the real frames: " + ", ".join(f"{v} {p:.2f} dB" for v, p in info["psnr_versions"].items()))
-    versions_ = list(next(iter(table.values())))
-    print("| IDM | " + " | ".join(f"L1 {v}" for v in versions_) + " |")
-    print("|---|" + "---|" * len(versions_))
+    versions_ = list(table["run"])
+    others = len(table) > 1
+    print("| IDM | " + " | ".join(f"L1 {v}" for v in versions_) + (" | L1 imagined - run (95% CI) |" if others else " |"))
+    print("|---|" + "---|" * (len(versions_) + others))
     for name, cells in table.items():
-        print(f"| {name} ({idms[name]}) | " + " | ".join(f"{cells[v]:.4f}" for v in versions_) + " |")
+        paired_cell = ""
+        if others:
+            diff = cells.get("imagined - run")
+            paired_cell = " | -" if diff is None else " | {:+.4f} ({:+.4f}, {:+.4f})".format(*diff)
+        print(f"| {name} ({idms[name]}) | " + " | ".join(f"{cells[v]:.4f}" for v in versions_) + paired_cell + " |")
     if against:
         rows = compare_video_models(args.run, against, args.clips, args.samples, args.steps)
         print(f"\nvideo models on the same clips and seeds, imagined frames decoded by {args.run}'s IDM, paired "

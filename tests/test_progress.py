@@ -159,8 +159,9 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
     spec = importlib.util.spec_from_file_location("idm_decoding_gap", ROOT / "bench" / "idm_decoding_gap.py")
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    info, table = bench.measure(str(tmp_path / "run"), {"run": str(tmp_path / "run")}, per_episode=2, steps=2,
-                                strengths=(0.5,))
+    info, table = bench.measure(str(tmp_path / "run"), {"run": str(tmp_path / "run"), "same": str(tmp_path / "run")},
+                                per_episode=2, steps=2, strengths=(0.5,))
+    assert table["same"].pop("imagined - run") == (0.0, 0.0, 0.0)  # the same IDM, paired on the same frames
     assert info["clips"] == 4 and math.isfinite(info["psnr"])  # 2 clips of each of the 2 held-out episodes
     assert list(table["run"]) == ["real", "codec", "reimagined 0.5", "imagined"]
     assert all(math.isfinite(v) for v in table["run"].values())
