@@ -83,7 +83,7 @@ class Reimagining:
     @classmethod
     def from_run(cls, config: Mapping[str, Any], module, cfg) -> Reimagining:
         """The re-imagining `idm.train.reimagined` (`config`) asks for, with the video run's loaded module and
-        config (`vidar.stages.idm.reimagining` loads them)."""
+        config (`vidar.stages.idm.load_reimagining` loads them)."""
         pipeline = module.pipeline(steps=config.get("steps"), guidance_scale=config.get("guidance_scale"),
                                    shift=config.get("shift"), sampler=config.get("sampler"))
         return cls(pipeline, int(cfg.data.num_frames), float(cfg.data.fps), int(cfg.data.height),
