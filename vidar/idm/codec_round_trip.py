@@ -136,9 +136,12 @@ class RoundTripFrames(WrappedDataset):
                                "read (FrameDataModule.train_dataloader() runs it; vidar.data.augment.prepare_dataset "
                                "does it for a stack of wrappers)")
         item = self.dataset[index]
-        if torch.rand(()) < self.probability:
-            item = dict(item, frame=(self.frames[index].float() / 127.5 - 1).to(item["frame"].dtype))
-        return item
+        return with_stored_frame(item, self.frames[index]) if torch.rand(()) < self.probability else item
+
+
+def with_stored_frame(item: dict[str, Any], stored: Tensor) -> dict[str, Any]:
+    """`item` with its frame replaced by a stored uint8 frame [3, H, W], in [-1, 1] and the item's dtype."""
+    return dict(item, frame=(stored.float() / 127.5 - 1).to(item["frame"].dtype))
 
 
 def enabled(config: Mapping[str, Any] | None) -> bool:

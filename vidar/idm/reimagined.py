@@ -37,6 +37,7 @@ from torch.utils.data import Dataset
 from vidar.data.augment import WrappedDataset, plain_dataset
 from vidar.data.observation import to_model_range
 from vidar.errors import ConfigError, DataError
+from vidar.idm.codec_round_trip import with_stored_frame
 from vidar.video.io import to_uint8
 
 log = logging.getLogger(__name__)
@@ -189,5 +190,5 @@ class ReimaginedFrames(WrappedDataset):
                                "does it for a stack of wrappers)")
         item = self.dataset[index]
         if self.available[index] and torch.rand(()) < self.probability:
-            item = dict(item, frame=(self.frames[index].float() / 127.5 - 1).to(item["frame"].dtype))
+            return with_stored_frame(item, self.frames[index])
         return item
