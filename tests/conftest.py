@@ -36,6 +36,21 @@ LATENT = ["backbone=latent_dit", "backbone.params.dim=64", "backbone.params.dept
           "backbone.autoencoder.width=8", "backbone.autoencoder.latent_channels=4", "backbone.autoencoder.batch_size=8"]
 
 
+def pytest_configure(config):
+    """Each pytest-xdist worker gets its share of the cores, for its own torch and the processes it starts.
+
+    Torch starts one thread per core in every process. With two workers, each starting training subprocesses
+    (two ranks for the multi-process tests), 2 cores ran 4-6 busy threads, and on a host with CPU steal a
+    2-step tiny run took past its 300-second limit. OMP_NUM_THREADS is inherited by every subprocess; one the
+    caller set is kept.
+    """
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if workers > 1 and "OMP_NUM_THREADS" not in os.environ:
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        os.environ["OMP_NUM_THREADS"] = str(threads)
+        torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="session")
 def cache_dir(tmp_path_factory) -> Path:
     """One synthetic-data cache for the whole session (VIDAR_CACHE)."""
