@@ -10,7 +10,9 @@ reused, and one with fewer is run again, which resumes its evaluation from its e
 - <vidar row>_replan<N>: each of those receding-horizon instead, planning again after N executed frames, for
   each N of `--replan`, <vidar row>_steps<S>, sampling with S UniPC steps, for each S of `--steps`
   (lever 5 of the issue), and <vidar row>_cfg<G>, sampling with classifier-free guidance scale G, for each G
-  of `--guidance` (1: no guidance, one network pass a step instead of two), and <vidar row>_idm_<NAME>, the
+  of `--guidance` (1: no guidance, one network pass a step instead of two), <vidar row>_smooth<W>, each
+  executed action the mean of the IDM's reads of W imagined frames (policy.smooth_frames), for each W of
+  `--smooth`, and <vidar row>_idm_<NAME>, the
   frames decoded by the IDM of another run, for each `--idm-run NAME=RUN` (the IDM lever: the same video model,
   another inverse dynamics model);
 - bc (or NAME): the direct visuomotor baseline of each `--bc-run [NAME=]RUN` (a `train target=bc` run).
@@ -22,7 +24,7 @@ that many episodes. It also counts the seeds each row wins (succeeds where K = 1
 
 Run: python bench/cpu_policy.py --run RUN --out DIR [--episodes 20] [--rerankers progress,heuristic,random]
      [--reranker-row "lowest=progress reranker.params.weights={progress:-1.0,regress:0.0,plausible:0.0}"]
-     [--replan 2,4] [--steps 20] [--guidance 1,4] [--idm-run r4k=IDM_RUN ...]
+     [--replan 2,4] [--steps 20] [--guidance 1,4] [--smooth 3] [--idm-run r4k=IDM_RUN ...]
      [--bc-run bc10=RUN2 --bc-run bc40=RUN3 ...]
 """
 
@@ -62,6 +64,9 @@ def rows(args: argparse.Namespace) -> dict[str, list[str]]:
     for scale in filter(None, args.guidance.split(",")):
         variants[f"_cfg{float(scale):g}"] = ["policy.mode=open_loop", "policy.steps=10",
                                              f"policy.guidance_scale={float(scale)}"]
+    for window in filter(None, args.smooth.split(",")):
+        variants[f"_smooth{int(window)}"] = ["policy.mode=open_loop", "policy.steps=10",
+                                             f"policy.smooth_frames={int(window)}"]
     for entry in args.idm_run:
         name, _, run = entry.partition("=")
         if not (name and run):
@@ -161,6 +166,8 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--steps", default="", metavar="S,T", help="also every Vidar row with S sampling steps")
     parser.add_argument("--guidance", default="", metavar="G,H",
                         help="also every Vidar row sampled with classifier-free guidance scale G (1: none)")
+    parser.add_argument("--smooth", default="", metavar="W,V",
+                        help="also every Vidar row executing each action as the mean over W imagined frames")
     parser.add_argument("--idm-run", action="append", default=[], metavar="NAME=RUN",
                         help="also every Vidar row with the IDM of RUN (a `train target=idm` run); repeat for several")
     parser.add_argument("--bc-run", action="append", default=[], metavar="[NAME=]RUN",

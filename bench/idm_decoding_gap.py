@@ -17,6 +17,9 @@ with a 95% bootstrap interval):
   trains on with `idm.train.reimagined` (`VideoPipeline.reimagine`: the clip's latents noised to the time at
   which the sampler's last S share of its steps begins, denoised from its first frame and prompt; one seed per
   clip). A small S keeps the clip's motion, so the recorded actions still describe it.
+With `--smooth W` the real and imagined reads are also scored smoothed over W frames, as the policy executes
+them with `policy.smooth_frames=W` (each clip's real first frame read in front), paired clip by clip
+against the unsmoothed reads.
 Every version's PSNR against the real frames is printed once. With `--against NAME=RUN` (a lever's paired
 comparison of video models: another run trained on the same data, e.g. with `video.state_conditioning`), each
 such run's video model also imagines every clip with the same seeds, and a second table gives every video
@@ -24,7 +27,7 @@ model's PSNR and imagined L1 (decoded by `--run`'s IDM), clip by clip paired aga
 difference over the clips with a 95% bootstrap interval. Nothing here trains; CPU threads are torch's.
 
 Run: python bench/idm_decoding_gap.py --run RUN [--idm-run rt=IDM_RUN ...] [--against state=RUN_S ...]
-     [--reimagine 0.3 ...] [--clips 4 --samples 1 --steps 10]
+     [--reimagine 0.3 ...] [--smooth 3 ...] [--clips 4 --samples 1 --steps 10]
 """
 
 from __future__ import annotations
@@ -34,10 +37,12 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from vidar.data.datamodule import VideoDataModule
 from vidar.data.sources import target_source
+from vidar.policies.frames import smooth_over_frames
 from vidar.runs import load_idm, load_video, run_embodiment
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -112,11 +117,22 @@ def imagined_actions(items: list[dict], samples: int) -> torch.Tensor:
     return torch.stack([item["actions"][1:] for item in items]).float().repeat_interleave(samples, 0).flatten(0, 1)
 
 
+def smoothed_reads(reads: torch.Tensor, first: torch.Tensor, clips: int, window: int) -> torch.Tensor:
+    """An IDM's reads of frames 1..T-1 [clips * (T - 1), A] smoothed over frames as the policy executes them
+    (`policy.smooth_frames`): with the read of each clip's real first frame [clips, A] in front, then dropped."""
+    sequences = torch.cat([first[:, None], reads.view(clips, -1, reads.shape[-1])], dim=1)
+    smooth = np.stack([smooth_over_frames(sequence.numpy(), window) for sequence in sequences])
+    return torch.from_numpy(smooth[:, 1:]).flatten(0, 1)
+
+
 def measure(run: str, idms: dict[str, str], per_episode: int = 4, samples: int = 1, steps: int = 10,
-            strengths: tuple[float, ...] = ()) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
+            strengths: tuple[float, ...] = (), windows: tuple[int, ...] = ()
+            ) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
     """({clips, frames, psnr (the imagined frames'), psnr_versions (every version's), sample_s}, IDM name ->
     version -> mean L1 of frames 1..T-1; each IDM but the run's also has `imagined - run`, its imagined L1 minus
-    the run's IDM's, clip by clip: (mean, 95% bootstrap low, high))."""
+    the run's IDM's, clip by clip: (mean, 95% bootstrap low, high)). For each of `windows` the real and the
+    imagined reads are also scored smoothed over that many frames (versions `real smoothW`, `imagined smoothW`),
+    and every IDM has `imagined smoothW - imagined`, the change smoothing makes, clip by clip."""
     torch.manual_seed(0)
     module, cfg = load_video(run, device="cpu")
     items = clips(run, cfg, per_episode)
@@ -128,14 +144,27 @@ def measure(run: str, idms: dict[str, str], per_episode: int = 4, samples: int =
     targets = {version: imagined_actions(items, samples) if version == "imagined" else actions
                for version in frames}
     table, per_clip = {}, {}
+    first = torch.stack([item["video"][0] for item in items])  # the real observation each plan starts from
+    for window in windows:
+        for version in ("real", "imagined"):
+            targets[f"{version} smooth{window}"] = targets[version]
     for name, idm_run in idms.items():
         model, _ = load_idm(idm_run, device="cpu")
-        per_clip[name] = {version: (model.predict(batch) - targets[version]).abs().view(len(items), -1).mean(1).numpy()
-                          for version, batch in frames.items()}
+        reads = {version: model.predict(batch) for version, batch in frames.items()}
+        for window in windows:
+            first_reads = model.predict(first)
+            reads[f"real smooth{window}"] = smoothed_reads(reads["real"], first_reads, len(items), window)
+            reads[f"imagined smooth{window}"] = smoothed_reads(
+                reads["imagined"], first_reads.repeat_interleave(samples, 0), len(items) * samples, window)
+        per_clip[name] = {version: (read - targets[version]).abs().view(len(items), -1).mean(1).numpy()
+                          for version, read in reads.items()}
         table[name] = {version: float(errors.mean()) for version, errors in per_clip[name].items()}
     for name in table:
         if name != "run":  # each other IDM against the run's, clip by clip on the same frames
             table[name]["imagined - run"] = paired(per_clip[name]["imagined"], per_clip["run"]["imagined"])
+        for window in windows:
+            table[name][f"imagined smooth{window} - imagined"] = paired(per_clip[name][f"imagined smooth{window}"],
+                                                                        per_clip[name]["imagined"])
     return info, table
 
 
@@ -191,16 +220,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=int, default=10, help="UniPC sampling steps (the recipe's policy: 10)")
     parser.add_argument("--against", action="append", default=[],
                         help="NAME=RUN: another run's video model, imagining the same clips, paired against --run's")
+    parser.add_argument("--smooth", action="append", type=int, default=[],
+                        help="W: also score the reads smoothed over W frames, as policy.smooth_frames=W executes them")
     parser.add_argument("--reimagine", action="append", type=float, default=[],
                         help="S: also score the clips re-imagined at strength S (idm.train.reimagined.strength)")
     args = parser.parse_args(argv)
     against = named_runs(args.against, "--against", {}, "a video/ stage trained on the same data")
     idms = named_runs(args.idm_run, "--idm-run", {"run": args.run}, "an idm/ stage")
-    info, table = measure(args.run, idms, args.clips, args.samples, args.steps, tuple(args.reimagine))
+    windows = tuple(args.smooth)
+    info, table = measure(args.run, idms, args.clips, args.samples, args.steps, tuple(args.reimagine), windows)
     print(f"{info['clips']} held-out clips of {info['frames']} frames, {args.samples} imagined sample(s) each: "
           f"imagined PSNR {info['psnr']:.2f} dB ({info['sample_s']:.0f} s to sample)")
     print("PSNR against the real frames: " + ", ".join(f"{v} {p:.2f} dB" for v, p in info["psnr_versions"].items()))
-    versions_ = list(table["run"])
+    versions_ = [v for v in table["run"] if not v.endswith(" - imagined")]
     others = len(table) > 1
     print("| IDM | " + " | ".join(f"L1 {v}" for v in versions_) + (" | L1 imagined - run (95% CI) |" if others else " |"))
     print("|---|" + "---|" * (len(versions_) + others))
@@ -210,6 +242,10 @@ def main(argv: list[str] | None = None) -> None:
             diff = cells.get("imagined - run")
             paired_cell = " | -" if diff is None else " | {:+.4f} ({:+.4f}, {:+.4f})".format(*diff)
         print(f"| {name} ({idms[name]}) | " + " | ".join(f"{cells[v]:.4f}" for v in versions_) + paired_cell + " |")
+    for window in windows:
+        print(f"smoothing over {window} frames, imagined L1 change clip by clip (95% CI): " + ", ".join(
+            "{} {:+.4f} ({:+.4f}, {:+.4f})".format(name, *cells[f"imagined smooth{window} - imagined"])
+            for name, cells in table.items()))
     if against:
         rows = compare_video_models(args.run, against, args.clips, args.samples, args.steps)
         print(f"\nvideo models on the same clips and seeds, imagined frames decoded by {args.run}'s IDM, paired "

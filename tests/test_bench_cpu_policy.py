@@ -51,10 +51,10 @@ def test_the_table_pairs_rows_by_seed_and_says_when_a_difference_is_beyond_the_n
     assert (tmp_path / "cpu_policy_table.md").read_text().strip() == text
 
 
-def test_bc_runs_become_named_rows_and_each_replan_step_count_guidance_or_idm_a_copy_of_the_vidar_rows():
+def test_bc_runs_become_named_rows_and_each_replan_step_count_guidance_smoothing_or_idm_a_copy_of_the_vidar_rows():
     import argparse
 
-    table = load().rows(argparse.Namespace(run="R", rerankers="progress", replan="2,4", steps="20", guidance="1,4.5",
+    table = load().rows(argparse.Namespace(run="R", rerankers="progress", replan="2,4", steps="20", guidance="1,4.5", smooth="3",
                                            idm_run=["r4k=/runs/idm"], bc_run=["bc10=/runs/a", "/runs/b"],
                                            reranker_row=["low=progress reranker.params.weights={progress:-1.0}"]))
     low = table["vidar_k4_low"]
@@ -70,13 +70,15 @@ def test_bc_runs_become_named_rows_and_each_replan_step_count_guidance_or_idm_a_
     assert "policy.guidance_scale=4.5" in table["vidar_k4_progress_cfg4.5"]
     assert {"policy.run=R", "policy.idm_run=/runs/idm", "policy.candidates=4"} <= set(table["vidar_k4_progress_idm_r4k"])
     assert "policy.idm_run=/runs/idm" not in table["vidar_k1"]
-    assert set(load().rows(argparse.Namespace(run="R", rerankers="", replan="", steps="", guidance="", idm_run=[],
+    assert {"policy.smooth_frames=3", "policy.mode=open_loop", "policy.candidates=1"} <= set(table["vidar_k1_smooth3"])
+    assert not any("smooth_frames" in o for o in table["vidar_k1"])
+    assert set(load().rows(argparse.Namespace(run="R", rerankers="", replan="", steps="", guidance="", smooth="", idm_run=[],
                                               bc_run=[], reranker_row=[]))) == {"vidar_k1"}
     with pytest.raises(SystemExit, match="NAME=RUN"):
-        load().rows(argparse.Namespace(run="R", rerankers="", replan="", steps="", guidance="", idm_run=["/runs/idm"],
+        load().rows(argparse.Namespace(run="R", rerankers="", replan="", steps="", guidance="", smooth="", idm_run=["/runs/idm"],
                                        bc_run=[], reranker_row=[]))
     with pytest.raises(SystemExit, match="NAME=RERANKER"):
-        load().rows(argparse.Namespace(run="R", rerankers="", replan="", steps="", guidance="", idm_run=[], bc_run=[],
+        load().rows(argparse.Namespace(run="R", rerankers="", replan="", steps="", guidance="", smooth="", idm_run=[], bc_run=[],
                                        reranker_row=["low="]))
 
 

@@ -12,7 +12,7 @@ import torch
 from vidar.backbones.tiny_dit import TinyDiT
 from vidar.data.clips import clip_frame_times
 from vidar.errors import ConfigError
-from vidar.policies.frames import steps_of, to_control_rate
+from vidar.policies.frames import smooth_over_frames, steps_of, to_control_rate
 from vidar.policies.vidar import VidarPolicy
 from vidar.rerank.heuristic import HeuristicReranker
 from vidar.sim.evaluate import evaluate_policy
@@ -68,6 +68,20 @@ def test_frame_times_and_50_hz_interpolation_for_integer_and_non_integer_ratios(
     np.testing.assert_allclose(plan[:, 0], np.arange(13) / 50 * 8, atol=1e-6)  # linear in time, any ratio
 
 
+def test_smoothing_over_frames_averages_independent_errors_and_keeps_a_steady_motion_inside_the_clip():
+    ramp = np.stack([np.arange(8.0), 2 * np.arange(8.0)], axis=1)  # a motion at constant speed, 2 joints
+    np.testing.assert_array_equal(smooth_over_frames(ramp, 1), ramp)
+    three = smooth_over_frames(ramp, 3)
+    np.testing.assert_allclose(three[1:-1], ramp[1:-1], atol=1e-6)  # unchanged inside the clip
+    np.testing.assert_allclose(three[[0, -1]], [[0.5, 1.0], [6.5, 13.0]], atol=1e-6)  # the ends: the frames there are
+    np.testing.assert_allclose(smooth_over_frames(ramp, 5)[2], [2.0, 4.0], atol=1e-6)
+    noise = np.random.default_rng(0).normal(size=(4000, 1))  # errors independent from frame to frame
+    assert 0.30 < smooth_over_frames(noise, 3)[1:-1].var() / noise.var() < 0.37  # about a third of the variance
+    for window in (0, 2, -3):
+        with pytest.raises(ConfigError, match=f"policy.smooth_frames must be an odd positive number.*got {window}"):
+            smooth_over_frames(ramp, window)
+
+
 class FakePipeline:
     """Stands in for G: counts plans, returns K videos that brighten over time (candidate k by k)."""
 
@@ -102,6 +116,22 @@ def test_open_loop_and_receding_horizon_plan_the_expected_number_of_times(mode, 
     assert len(chunks) == plans and all(len(c["scores"]) == 3 and 0 <= c["chosen"] < 3 for c in chunks)
     assert {"generation_s", "rerank_s", "decode_s", "total_s"} <= set(chunks[0])
     assert (tmp_path / "videos" / "episode_000_seed100000_candidates.mp4").is_file()
+
+
+def test_the_policy_executes_the_smoothed_reads_of_its_imagined_frames():
+    reads = torch.zeros(5, 14)
+    reads[2, 0] = 1.0  # the IDM misreads one imagined frame: a spike on the first joint
+    spiky = lambda video: reads.clone()  # noqa: E731
+    frames = {"cam_high": np.zeros((24, 32, 3), np.uint8)}
+    plans = {}
+    for window in (1, 3):
+        policy = VidarPolicy(FakePipeline(), spiky, None, height=36, width=32, num_frames=5, fps=10.0, candidates=1,
+                             mode="open_loop", smooth_frames=window)
+        plans[window] = policy.plan(frames, "task").actions[:, 0]
+    assert plans[1].max() == pytest.approx(1.0) and plans[3].max() == pytest.approx(1 / 3)
+    assert plans[3][[5, 15]] == pytest.approx([1 / 3, 1 / 3])  # frames 1 and 3 share the spike with frame 2
+    with pytest.raises(ConfigError, match="policy.smooth_frames must be an odd positive number"):
+        VidarPolicy(FakePipeline(), spiky, None, height=36, width=32, num_frames=5, fps=10.0, smooth_frames=2)
 
 
 def test_the_none_reranker_makes_k_one(tmp_path):

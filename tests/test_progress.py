@@ -160,10 +160,17 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
     info, table = bench.measure(str(tmp_path / "run"), {"run": str(tmp_path / "run"), "same": str(tmp_path / "run")},
-                                per_episode=2, steps=2, strengths=(0.5,))
+                                per_episode=2, steps=2, strengths=(0.5,), windows=(1, 3))
     assert table["same"].pop("imagined - run") == (0.0, 0.0, 0.0)  # the same IDM, paired on the same frames
     assert info["clips"] == 4 and math.isfinite(info["psnr"])  # 2 clips of each of the 2 held-out episodes
-    assert list(table["run"]) == ["real", "codec", "reimagined 0.5", "imagined"]
+    # smoothing over 1 frame changes nothing: the first frame's read is put in front and dropped again
+    assert table["run"].pop("imagined smooth1 - imagined") == (0.0, 0.0, 0.0)
+    assert table["run"]["imagined smooth1"] == pytest.approx(table["run"]["imagined"], abs=1e-6)
+    assert table["run"]["real smooth1"] == pytest.approx(table["run"]["real"], abs=1e-6)
+    change, low, high = table["run"].pop("imagined smooth3 - imagined")
+    assert low <= change <= high and change == pytest.approx(table["run"]["imagined smooth3"] - table["run"]["imagined"])
+    assert list(table["run"]) == ["real", "codec", "reimagined 0.5", "imagined", "real smooth1", "imagined smooth1",
+                                  "real smooth3", "imagined smooth3"]
     assert all(math.isfinite(v) for v in table["run"].values())
     assert list(info["psnr_versions"]) == ["codec", "reimagined 0.5", "imagined"]
     # its paired comparison of video models: the same model against itself imagines the same frames, seed by seed

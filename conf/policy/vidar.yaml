@@ -19,3 +19,4 @@ device: auto           # auto = cuda when available, else cpu
 precision: auto        # sampling: auto (bf16 autocast on GPU, fp32 on CPU) | 32 | bf16
 idm_precision: "32"    # IDM inference: "32" or bf16
 seed: 0                # candidate k of chunk c in the episode of scene seed s uses seed + 1000 s + K c + k
+smooth_frames: 1       # each executed action the mean of the IDM's reads of this many imagined frames centred on it (odd; 1: none)

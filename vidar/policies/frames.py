@@ -33,6 +33,27 @@ def to_control_rate(actions: np.ndarray, times: np.ndarray, rate: float = CONTRO
     return np.stack(columns, axis=1).astype(np.float32)
 
 
+def smooth_over_frames(actions: np.ndarray, window: int) -> np.ndarray:
+    """Each frame's action [T, A] -> the mean of the `window` frames' actions centred on it (odd; 1: unchanged).
+
+    The IDM reads every frame on its own, so its errors on imagined frames differ from frame to frame; the
+    mean over neighbouring frames averages them out, at the cost of rounding sharp turns of the motion. At
+    the clip's ends the window shrinks to the frames there are (the first frame: itself and the next
+    `window // 2`), so a motion at constant speed is unchanged but at the two ends, which move inwards.
+    """
+    window = int(window)
+    if window < 1 or window % 2 == 0:
+        raise ConfigError(f"policy.smooth_frames must be an odd positive number of frames (1: no smoothing), got {window}")
+    actions = np.asarray(actions, dtype=np.float32)
+    if window == 1 or len(actions) < 2:
+        return actions.copy()
+    half = window // 2
+    sums = np.concatenate([np.zeros((1, actions.shape[1]), np.float64), np.cumsum(actions, axis=0, dtype=np.float64)])
+    start = np.clip(np.arange(len(actions)) - half, 0, len(actions))
+    stop = np.clip(np.arange(len(actions)) + half + 1, 0, len(actions))
+    return ((sums[stop] - sums[start]) / (stop - start)[:, None]).astype(np.float32)
+
+
 def steps_of(frames: int, fps: float, rate: float = CONTROL_HZ) -> int:
     """Control steps spanned by `frames` frame intervals at `fps` (e.g. 8 frames at 10 fps: 40 steps)."""
     return int(round(frames * rate / fps))

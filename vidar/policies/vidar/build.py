@@ -35,6 +35,7 @@ def from_parts(module, idm: torch.nn.Module, data: DictConfig, node: DictConfig 
         pipeline, decoder, builders.build_test_time_reranker(settings.reranker, None if run is None else str(run)),
         height=data.height, width=data.width, num_frames=settings.num_frames or data.num_frames, fps=data.fps,
         candidates=settings.candidates, mode=settings.mode, replan_every=settings.replan_every, seed=settings.seed,
+        smooth_frames=settings.smooth_frames,
         embodiment=embodiment if embodiment is not None else simulator_default(data.get("embodiment")),
     )
 

@@ -18,7 +18,7 @@ from vidar.data.observation import layout, build_prompt, unified_frame
 from vidar.embodiment import EmbodimentSpec, get_embodiment
 from vidar.errors import ConfigError
 from vidar.policies.base import attempt, unwrap
-from vidar.policies.frames import FrameDecoder, module_device, steps_of, to_control_rate
+from vidar.policies.frames import FrameDecoder, module_device, smooth_over_frames, steps_of, to_control_rate
 from vidar.policies.vidar.settings import MODES
 from vidar.protocol import EpisodeContext, Observation
 from vidar.rerank.base import Candidates, Reranker, checked_ranking
@@ -59,6 +59,7 @@ class VidarPolicy:
         replan_every: int | None = None,
         seed: int = 0,
         embodiment: str | EmbodimentSpec = "aloha",
+        smooth_frames: int = 1,
     ) -> None:
         if mode not in MODES:
             raise ConfigError(f"policy.mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -85,6 +86,8 @@ class VidarPolicy:
         self.execute_frames = execute
         self.execute_steps = steps_of(execute, self.fps, self.spec.control_hz)
         self.seed = int(seed)
+        smooth_over_frames(np.zeros((1, 1)), smooth_frames)  # an even or non-positive window fails here, at build
+        self.smooth_frames = int(smooth_frames)
         self.history = True  # keep every plan, imagined frame and the first candidates (eval's videos, info)
         self.reset(EpisodeContext("", 0))
 
@@ -269,7 +272,8 @@ class VidarPolicy:
             chosen, scores, details = 0, [0.0], [{}]
         reranked = time.perf_counter()
         actions = candidates.actions()[chosen] if candidates.decoded else self.decoder(videos[chosen])
-        plan = to_control_rate(actions.numpy(), clip_frame_times(self.num_frames, self.fps), self.spec.control_hz)
+        actions = smooth_over_frames(actions.numpy(), self.smooth_frames)
+        plan = to_control_rate(actions, clip_frame_times(self.num_frames, self.fps), self.spec.control_hz)
         done = time.perf_counter()
         timing = {"generation": generation, "rerank": reranked - start, "decode": done - reranked,
                   "total": generation + done - start}

@@ -47,6 +47,7 @@ class VidarSettings:
     precision: str
     idm_precision: str
     seed: int
+    smooth_frames: int
 
     @classmethod
     def from_node(cls, node: DictConfig | dict[str, Any] | None) -> VidarSettings:
