@@ -151,8 +151,8 @@ def measure(run: str, idms: dict[str, str], per_episode: int = 4, samples: int =
     for name, idm_run in idms.items():
         model, _ = load_idm(idm_run, device="cpu")
         reads = {version: model.predict(batch) for version, batch in frames.items()}
+        first_reads = model.predict(first) if windows else None
         for window in windows:
-            first_reads = model.predict(first)
             reads[f"real smooth{window}"] = smoothed_reads(reads["real"], first_reads, len(items), window)
             reads[f"imagined smooth{window}"] = smoothed_reads(
                 reads["imagined"], first_reads.repeat_interleave(samples, 0), len(items) * samples, window)

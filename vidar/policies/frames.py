@@ -33,6 +33,13 @@ def to_control_rate(actions: np.ndarray, times: np.ndarray, rate: float = CONTRO
     return np.stack(columns, axis=1).astype(np.float32)
 
 
+def smoothing_window(window: int) -> int:
+    """`policy.smooth_frames`, checked: an odd positive number of frames (1: no smoothing)."""
+    if int(window) < 1 or int(window) % 2 == 0:
+        raise ConfigError(f"policy.smooth_frames must be an odd positive number of frames (1: no smoothing), got {window}")
+    return int(window)
+
+
 def smooth_over_frames(actions: np.ndarray, window: int) -> np.ndarray:
     """Each frame's action [T, A] -> the mean of the `window` frames' actions centred on it (odd; 1: unchanged).
 
@@ -41,9 +48,7 @@ def smooth_over_frames(actions: np.ndarray, window: int) -> np.ndarray:
     the clip's ends the window shrinks to the frames there are (the first frame: itself and the next
     `window // 2`), so a motion at constant speed is unchanged but at the two ends, which move inwards.
     """
-    window = int(window)
-    if window < 1 or window % 2 == 0:
-        raise ConfigError(f"policy.smooth_frames must be an odd positive number of frames (1: no smoothing), got {window}")
+    window = smoothing_window(window)
     actions = np.asarray(actions, dtype=np.float32)
     if window == 1 or len(actions) < 2:
         return actions.copy()

@@ -18,7 +18,8 @@ from vidar.data.observation import layout, build_prompt, unified_frame
 from vidar.embodiment import EmbodimentSpec, get_embodiment
 from vidar.errors import ConfigError
 from vidar.policies.base import attempt, unwrap
-from vidar.policies.frames import FrameDecoder, module_device, smooth_over_frames, steps_of, to_control_rate
+from vidar.policies.frames import (FrameDecoder, module_device, smooth_over_frames, smoothing_window, steps_of,
+                                   to_control_rate)
 from vidar.policies.vidar.settings import MODES
 from vidar.protocol import EpisodeContext, Observation
 from vidar.rerank.base import Candidates, Reranker, checked_ranking
@@ -86,8 +87,7 @@ class VidarPolicy:
         self.execute_frames = execute
         self.execute_steps = steps_of(execute, self.fps, self.spec.control_hz)
         self.seed = int(seed)
-        smooth_over_frames(np.zeros((1, 1)), smooth_frames)  # an even or non-positive window fails here, at build
-        self.smooth_frames = int(smooth_frames)
+        self.smooth_frames = smoothing_window(smooth_frames)  # an even or non-positive window fails at build
         self.history = True  # keep every plan, imagined frame and the first candidates (eval's videos, info)
         self.reset(EpisodeContext("", 0))
 
