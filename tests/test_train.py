@@ -39,6 +39,43 @@ def test_a_finished_run_is_skipped_when_run_again(compose_config, tmp_path):
     assert summary["video"][0]["skipped"] and weights.stat().st_mtime_ns == stamp
 
 
+def finetune_for(compose_config, folder):
+    """Train target=video's finetune stage in `folder` for a given number of steps, checkpointing every step."""
+    return lambda steps: train(compose_config("target=video", "stage=[finetune]",
+                                              "callbacks.checkpoint.every_n_train_steps=1",
+                                              f"trainer.max_steps={steps}"), folder)
+
+
+def test_a_finished_stage_rerun_with_other_max_steps_is_refused_and_trains_on_once_its_weights_are_moved(
+        compose_config, tmp_path):
+    run = finetune_for(compose_config, tmp_path)
+    run(2)
+    folder = tmp_path / "video/finetune"
+    weights = folder / "weights.safetensors"
+    stamp = weights.stat().st_mtime_ns
+    for steps in (1, 4):  # fewer or more steps than the weights were trained for: neither is skipped silently
+        with pytest.raises(ConfigError, match=f"finished under max_steps 2 .* max_steps is now {steps}: set the "
+                                              "stage's max_steps back to 2 .* move weights.safetensors out of"):
+            run(steps)
+    assert weights.stat().st_mtime_ns == stamp  # nothing written
+    weights.rename(tmp_path / "two_steps.safetensors")  # the error's way on: train the stage on to 4 steps
+    run(4)
+    stage = json.loads((folder / "stage.json").read_text())
+    assert (stage["resumed_from_step"], stage["global_step"], stage["max_steps"]) == (2, 4, 4)
+    assert load_file(weights).keys() == load_file(tmp_path / "two_steps.safetensors").keys()
+    assert run(4)["video"][0]["skipped"]
+
+
+def test_an_interrupted_stage_whose_checkpoint_is_past_max_steps_is_refused(compose_config, tmp_path):
+    run = finetune_for(compose_config, tmp_path)
+    run(3)
+    (tmp_path / "video/finetune/weights.safetensors").unlink()  # as if it had been killed after its last checkpoint
+    with pytest.raises(ConfigError, match="checkpoint .*last.ckpt is at step 3, past its max_steps 2: set the "
+                                          "stage's max_steps to 3 or more"):
+        run(2)
+    assert run(3)["video"][0]["resumed_from_step"] == 3  # the step it is at finishes it, as configured
+
+
 def test_target_all_trains_idm_then_video_and_writes_validation_videos(compose_config, tmp_path):
     summary = train(compose_config("stage=[finetune]"), tmp_path)
     assert summary["idm"]["global_step"] == 2

@@ -11,6 +11,7 @@ data and trainer from the run's typed settings (`vidar.training.settings`).
 
 from __future__ import annotations
 
+import json
 import logging
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -31,6 +32,8 @@ from vidar.training.distributed import build_strategy, sharded
 from vidar.training.settings import callback_nodes
 
 log = logging.getLogger(__name__)
+
+STAGE_SUMMARY = "stage.json"  # beside a finished stage's weights: its max_steps, the step it ended at, its metrics
 
 @dataclass
 class StageResult:
@@ -64,6 +67,10 @@ class Stage(Protocol):
     @property
     def datamodule(self) -> L.LightningDataModule:
         """Its data (built once)."""
+
+    @property
+    def max_steps(self) -> int:
+        """The optimizer steps it trains for (`stage_steps` of its own setting)."""
 
     def trainer(self, folder: Path) -> L.Trainer:
         """A Lightning Trainer writing under `folder`."""
@@ -130,6 +137,12 @@ def build_callbacks(runner: DictConfig, checkpoint_dir: Path, ema_decay: float |
     return callbacks
 
 
+def stage_steps(runner: DictConfig, max_steps: int) -> int:
+    """The steps a stage trains for: `trainer.max_steps` when set (0 or more, for every stage), else its own."""
+    configured = int(runner.trainer.get("max_steps", -1))
+    return configured if configured >= 0 else int(max_steps)
+
+
 def build_trainer(
     runner: DictConfig, stage_dir: Path, max_steps: int, ema_decay: float | None = None, model: Any = None
 ) -> L.Trainer:
@@ -140,9 +153,7 @@ def build_trainer(
     `model` is what FSDP wraps block by block (the backbone or the IDM).
     """
     node = plain(runner.trainer)
-    overrides: dict[str, Any] = {"default_root_dir": str(stage_dir)}
-    if int(node.get("max_steps", -1)) < 0:
-        overrides["max_steps"] = int(max_steps)
+    overrides: dict[str, Any] = {"default_root_dir": str(stage_dir), "max_steps": stage_steps(runner, max_steps)}
     callbacks = build_callbacks(runner, stage_dir / "checkpoints", ema_decay)
     if isinstance(node.get("strategy"), dict):
         wait_s = sum(float(getattr(callback, "wait_budget_s", 0.0)) for callback in callbacks)
@@ -201,6 +212,10 @@ class FrameStage(ABC):
             **self.frame_options(),
         )
 
+    @property
+    def max_steps(self) -> int:
+        return stage_steps(self.run.runner, self.settings.max_steps)
+
     def trainer(self, folder: Path) -> L.Trainer:
         return build_trainer(self.run.runner, folder, self.settings.max_steps, model=self.model)
 
@@ -211,17 +226,53 @@ def validated_at_end(trainer: L.Trainer) -> bool:
     return isinstance(interval, int) and trainer.global_step % interval == 0
 
 
+def finished_steps(folder: Path) -> int | None:
+    """The max_steps a finished stage trained under (its stage.json), None where the file does not say."""
+    try:
+        return int(json.loads((folder / STAGE_SUMMARY).read_text())["max_steps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def check_steps(name: str, folder: Path, steps: int, finished: int | None, resume_step: int | None) -> None:
+    """A ConfigError where the stage's max_steps is not the one its weights were trained under (`finished`),
+    or is below the step its checkpoint is at (`resume_step`).
+
+    A finished stage's weights are skipped over on a rerun, and a checkpoint past max_steps would end the
+    stage at once: either way the run would go on with a model of another length than configured.
+    """
+    if finished is not None and finished != steps:
+        raise ConfigError(
+            f"stage {name} finished under max_steps {finished} ({folder / WEIGHTS}), but its max_steps is now "
+            f"{steps}: set the stage's max_steps back to {finished} to use these weights, or start a new run "
+            f"folder (another hydra.run.dir); to train this stage on to step {steps} instead, move {WEIGHTS} out "
+            f"of {folder} and rerun: it resumes from {LAST} (the stages after it in the run were trained from the old "
+            "weights: move theirs out too to train them again)"
+        )
+    if resume_step is not None and resume_step > steps:
+        raise ConfigError(
+            f"stage {name}'s checkpoint {folder / LAST} is at step {resume_step}, past its max_steps {steps}: set "
+            f"the stage's max_steps to {resume_step} or more, or start a new run folder (another hydra.run.dir)"
+        )
+
+
 def run_stage(stage: Stage, folder: Path) -> StageResult:
-    """Train one stage in `folder` (skip when done, resume when interrupted) and leave its weights."""
+    """Train one stage in `folder` (skip when done, resume when interrupted) and leave its weights.
+
+    The stage's max_steps must be the one its weights were trained under, and its checkpoint's step at most
+    (`check_steps`).
+    """
     name, module, identity = stage.name, stage.module, stage.identity
     folder.mkdir(parents=True, exist_ok=True)
     weights = folder / WEIGHTS
     if weights.exists():
+        check_steps(name, folder, stage.max_steps, finished_steps(folder), None)
         log.info("stage %s is finished (%s): loading its weights", name, weights)
         load_weights(module, weights, identity)
         return StageResult(name, folder, weights, None, -1, skipped=True)
     last = folder / LAST
     resume_step = check_checkpoint(last, identity, module=module) if last.exists() else None
+    check_steps(name, folder, stage.max_steps, None, resume_step)
     if resume_step is not None:
         log.info("stage %s: resuming from %s at step %d", name, last, resume_step)
     else:
@@ -242,8 +293,9 @@ def run_stage(stage: Stage, folder: Path) -> StageResult:
     state = full_state_dict(trainer)  # FSDP: every rank takes part in gathering the full weights
     if trainer.is_global_zero:  # one writer under DDP; the other ranks wait until the weights exist
         save_weights(module, weights, identity, state)
-        summary = {"stage": name, "global_step": trainer.global_step, "resumed_from_step": resume_step,
+        summary = {"stage": name, "global_step": trainer.global_step, "max_steps": trainer.max_steps,
+                   "resumed_from_step": resume_step,
                    "metrics": {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}}
-        write_json(folder / "stage.json", summary)
+        write_json(folder / STAGE_SUMMARY, summary)
     trainer.strategy.barrier("vidar-stage-saved")
     return StageResult(name, folder, weights, resume_step, trainer.global_step, skipped=False)

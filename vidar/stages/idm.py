@@ -18,7 +18,7 @@ from vidar.errors import ConfigError
 from vidar.idm.codec_round_trip import CodecRoundTrip
 from vidar.idm.reimagined import Reimagining, check_config, enabled
 from vidar.runs import identity, load_video, read_config, video_stage_weights
-from vidar.stages import StageResult, build_trainer, run_stage
+from vidar.stages import StageResult, build_trainer, run_stage, stage_steps
 from vidar.training.distributed import shards_parameters
 from vidar.training.settings import TrainSettings
 
@@ -85,6 +85,10 @@ class IDMTraining:
             episode_cache_mb=run.clips.episode_cache_mb, val_train_episodes=train.val_train_episodes,
             train_wrapper=self.train_wrapper(),
         )
+
+    @property
+    def max_steps(self) -> int:
+        return stage_steps(self.run.runner, self.run.idm_train.max_steps)
 
     def trainer(self, folder: Path) -> L.Trainer:
         return build_trainer(self.run.runner, folder, self.run.idm_train.max_steps, model=self.model)

@@ -18,7 +18,7 @@ from vidar.data.datamodule import VideoDataModule
 from vidar.data.sources import prepare_source, target_source
 from vidar.errors import ConfigError
 from vidar.runs import identity, video_module
-from vidar.stages import StageResult, build_trainer, run_stage
+from vidar.stages import StageResult, build_trainer, run_stage, stage_steps
 from vidar.training.distributed import shards_parameters
 from vidar.training.settings import TrainSettings, VideoStage
 from vidar.video.cache import EncodingCache, backbone_key
@@ -105,6 +105,10 @@ class VideoTraining:
             if not all(d.signals for d in data.train_sets):
                 raise ConfigError(NO_CLIP_STATES.format(clips=f"stage {self.name}'s clips"))
         return data
+
+    @property
+    def max_steps(self) -> int:
+        return stage_steps(self.run.runner, self.stage.max_steps)
 
     def trainer(self, folder: Path) -> L.Trainer:
         return build_trainer(self.run.runner, folder, self.stage.max_steps, self.run.video.ema_decay,
