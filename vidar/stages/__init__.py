@@ -35,6 +35,7 @@ log = logging.getLogger(__name__)
 
 STAGE_SUMMARY = "stage.json"  # beside a finished stage's weights: its max_steps, the step it ended at, its metrics
 
+
 @dataclass
 class StageResult:
     """What one stage left behind."""
