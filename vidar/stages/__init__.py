@@ -235,13 +235,10 @@ def finished_steps(folder: Path) -> int | None:
         return None
 
 
-def check_steps(name: str, folder: Path, steps: int, finished: int | None, resume_step: int | None) -> None:
-    """A ConfigError where the stage's max_steps is not the one its weights were trained under (`finished`),
-    or is below the step its checkpoint is at (`resume_step`).
-
-    A finished stage's weights are skipped over on a rerun, and a checkpoint past max_steps would end the
-    stage at once: either way the run would go on with a model of another length than configured.
-    """
+def check_finished_steps(name: str, folder: Path, steps: int) -> None:
+    """A ConfigError where a finished stage's weights were trained under another max_steps than `steps`: the
+    rerun would skip the stage and go on with a model of another length than configured."""
+    finished = finished_steps(folder)
     if finished is not None and finished != steps:
         raise ConfigError(
             f"stage {name} finished under max_steps {finished} ({folder / WEIGHTS}), but its max_steps is now "
@@ -250,6 +247,11 @@ def check_steps(name: str, folder: Path, steps: int, finished: int | None, resum
             f"of {folder} and rerun: it resumes from {LAST} (the stages after it in the run were trained from the old "
             "weights: move theirs out too to train them again)"
         )
+
+
+def check_resume_step(name: str, folder: Path, steps: int, resume_step: int | None) -> None:
+    """A ConfigError where the stage's checkpoint is past `steps`: the stage would end at once, longer than
+    configured."""
     if resume_step is not None and resume_step > steps:
         raise ConfigError(
             f"stage {name}'s checkpoint {folder / LAST} is at step {resume_step}, past its max_steps {steps}: set "
@@ -260,20 +262,20 @@ def check_steps(name: str, folder: Path, steps: int, finished: int | None, resum
 def run_stage(stage: Stage, folder: Path) -> StageResult:
     """Train one stage in `folder` (skip when done, resume when interrupted) and leave its weights.
 
-    The stage's max_steps must be the one its weights were trained under, and its checkpoint's step at most
-    (`check_steps`).
+    The stage's max_steps must be the one its weights were trained under (`check_finished_steps`), and its
+    checkpoint's step at most (`check_resume_step`).
     """
     name, module, identity = stage.name, stage.module, stage.identity
     folder.mkdir(parents=True, exist_ok=True)
     weights = folder / WEIGHTS
     if weights.exists():
-        check_steps(name, folder, stage.max_steps, finished_steps(folder), None)
+        check_finished_steps(name, folder, stage.max_steps)
         log.info("stage %s is finished (%s): loading its weights", name, weights)
         load_weights(module, weights, identity)
         return StageResult(name, folder, weights, None, -1, skipped=True)
     last = folder / LAST
     resume_step = check_checkpoint(last, identity, module=module) if last.exists() else None
-    check_steps(name, folder, stage.max_steps, None, resume_step)
+    check_resume_step(name, folder, stage.max_steps, resume_step)
     if resume_step is not None:
         log.info("stage %s: resuming from %s at step %d", name, last, resume_step)
     else:
