@@ -12,7 +12,8 @@ reused, and one with fewer is run again, which resumes its evaluation from its e
   (lever 5 of the issue), and <vidar row>_cfg<G>, sampling with classifier-free guidance scale G, for each G
   of `--guidance` (1: no guidance, one network pass a step instead of two), <vidar row>_smooth<W>, each
   executed action the mean of the IDM's reads of W imagined frames (policy.smooth_frames), for each W of
-  `--smooth`, and <vidar row>_idm_<NAME>, the
+  `--smooth`, <vidar row>_eta<E>, sampled by stochastic Euler (`policy.sampler=euler policy.eta=E`, 10 steps:
+  more diverse candidates for test-time scaling) for each E of `--eta`, and <vidar row>_idm_<NAME>, the
   frames decoded by the IDM of another run, for each `--idm-run NAME=RUN` (the IDM lever: the same video model,
   another inverse dynamics model);
 - bc (or NAME): the direct visuomotor baseline of each `--bc-run [NAME=]RUN` (a `train target=bc` run).
@@ -24,8 +25,9 @@ that many episodes. It also counts the seeds each row wins (succeeds where K = 1
 
 Run: python bench/cpu_policy.py --run RUN --out DIR [--episodes 20] [--rerankers progress,heuristic,random]
      [--reranker-row "lowest=progress reranker.params.weights={progress:-1.0,regress:0.0,plausible:0.0}"]
-     [--replan 2,4] [--steps 20] [--guidance 1,4] [--smooth 3] [--idm-run r4k=IDM_RUN ...]
-     [--bc-run bc10=RUN2 --bc-run bc40=RUN3 ...]
+     [--replan 2,4] [--steps 20] [--guidance 1,4] [--smooth 3] [--eta 1] [--idm-run r4k=IDM_RUN ...]
+     [--bc-run bc10=RUN2 --bc-run bc40=RUN3 ...] [--only vidar_k4_progress_eta1]
+(`--only` runs only the named rows of those the flags make, and vidar_k1.)
 """
 
 from __future__ import annotations
@@ -67,12 +69,15 @@ def rows(args: argparse.Namespace) -> dict[str, list[str]]:
     for window in filter(None, args.smooth.split(",")):
         variants[f"_smooth{int(window)}"] = ["policy.mode=open_loop", "policy.steps=10",
                                              f"policy.smooth_frames={int(window)}"]
+    for eta in filter(None, args.eta.split(",")):
+        variants[f"_eta{float(eta):g}"] = ["policy.mode=open_loop", "policy.steps=10", "policy.sampler=euler",
+                                           f"policy.eta={float(eta)}"]
     for entry in args.idm_run:
         name, _, run = entry.partition("=")
         if not (name and run):
             raise SystemExit(f"--idm-run {entry!r}: give NAME=RUN, RUN a run whose idm/ stage decodes the frames")
         variants[f"_idm_{name}"] = ["policy.mode=open_loop", "policy.steps=10", f"policy.idm_run={run}"]
-    table = {name + suffix: [*overrides, *extra]
+    table = {name + suffix: overridden(overrides, extra)
              for suffix, extra in variants.items() for name, overrides in vidar.items()}
     for entry in args.bc_run:
         name, _, run = entry.rpartition("=")
@@ -99,6 +104,23 @@ def run_row(name: str, overrides: list[str], args: argparse.Namespace) -> dict:
         subprocess.run(command, check=True, stdout=subprocess.DEVNULL)
         done = json.loads(results.read_text())
     return done
+
+
+def only(table: dict[str, list[str]], names: str) -> dict[str, list[str]]:
+    """The rows of `table` that `names` (comma-separated) lists, with vidar_k1; all of them when it lists none."""
+    wanted = set(filter(None, names.split(",")))
+    if not wanted:
+        return table
+    unknown = wanted - set(table)
+    if unknown:
+        raise SystemExit(f"--only {', '.join(sorted(unknown))}: not a row of these flags; they make {', '.join(table)}")
+    return {name: overrides for name, overrides in table.items() if name in wanted | {"vidar_k1"}}
+
+
+def overridden(base: list[str], extra: list[str]) -> list[str]:
+    """`base` then `extra`, without the overrides of `base` whose key `extra` sets again (one value per key)."""
+    keys = {entry.partition("=")[0] for entry in extra}
+    return [entry for entry in base if entry.partition("=")[0] not in keys] + list(extra)
 
 
 def paired(a: np.ndarray, b: np.ndarray, resamples: int = 2000, seed: int = 0) -> tuple[float, float, float]:
@@ -168,13 +190,17 @@ def main(argv: list[str] | None = None) -> str:
                         help="also every Vidar row sampled with classifier-free guidance scale G (1: none)")
     parser.add_argument("--smooth", default="", metavar="W,V",
                         help="also every Vidar row executing each action as the mean over W imagined frames")
+    parser.add_argument("--eta", default="", metavar="E,F",
+                        help="also every Vidar row sampled by stochastic Euler at policy.eta=E (10 steps)")
     parser.add_argument("--idm-run", action="append", default=[], metavar="NAME=RUN",
                         help="also every Vidar row with the IDM of RUN (a `train target=idm` run); repeat for several")
     parser.add_argument("--bc-run", action="append", default=[], metavar="[NAME=]RUN",
                         help="a `train target=bc` run evaluated as row NAME (default bc); repeat for several")
+    parser.add_argument("--only", default="", metavar="ROW,ROW",
+                        help="of the rows the other flags make, run only these (and vidar_k1, the reference)")
     parser.add_argument("--summarize", action="store_true", help="only tabulate the rows OUT already holds")
     args = parser.parse_args(argv)
-    work = rows(args)
+    work = only(rows(args), args.only)
     if args.summarize:
         work = {n: o for n, o in work.items() if (Path(args.out) / n / "results.json").is_file()}
     done = {name: run_row(name, overrides, args) for name, overrides in work.items()}

@@ -19,7 +19,7 @@ The oracle row's episodes (OUT/episodes.jsonl, one line per episode as it ends; 
 results.json are those of `python -m vidar eval` (success, reward stages), so `--against NAME=EVAL_DIR` pairs it
 with other rows on the same seeds, as bench/cpu_policy.py does.
 
-Run: python bench/rerank_oracle.py --run RUN --out DIR [--episodes 40] [--candidates 4]
+Run: python bench/rerank_oracle.py --run RUN --out DIR [--episodes 40] [--candidates 4] [--sampler euler --eta 1]
      [--rerankers progress,consensus,action,heuristic] [--against k1=OUT/vidar_k1 ...] [--progress-model FILE]
 """
 
@@ -114,7 +114,7 @@ def build(args: argparse.Namespace):
     node = OmegaConf.load(config_dir() / "policy" / "vidar.yaml")
     node.reranker = OmegaConf.load(config_dir() / "reranker" / "random.yaml")
     node.run, node.candidates, node.mode = str(args.run), int(args.candidates), "open_loop"
-    node.sampler, node.steps = args.sampler, args.steps
+    node.sampler, node.steps, node.eta = args.sampler, args.steps, float(args.eta)
     policy = build_policy(node)
     rerankers = {name: builders.build_test_time_reranker(OmegaConf.load(config_dir() / "reranker" / f"{name}.yaml"),
                                                          str(args.run))
@@ -189,6 +189,8 @@ def evaluate(args: argparse.Namespace) -> tuple[dict, list[dict]]:
                 "instruction": TASKS[TASK], "max_steps": int(args.max_steps),
                 "camera": [rendering.HEIGHT, rendering.WIDTH], "run": str(args.run),
                 "rerankers": args.rerankers, "sampler": args.sampler, "steps": args.steps}
+    if args.eta:  # a journal of the ODE sampler (written before eta existed) resumes as it was
+        settings["eta"] = float(args.eta)
     journal = out / EPISODES
     finished = read_journal(journal, settings)
     seeds = [args.seed + k for k in range(args.episodes)]
@@ -258,6 +260,8 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--rerankers", default="progress,consensus,action,heuristic")
     parser.add_argument("--sampler", default="unipc")
     parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--eta", type=float, default=0.0,
+                        help="stochastic sampling (policy.eta, with --sampler euler): more diverse candidates")
     parser.add_argument("--max-steps", type=int, default=400)
     parser.add_argument("--progress-model", default=None, help="default: RUN/progress/weights.safetensors")
     parser.add_argument("--against", action="append", default=[], help="NAME=EVAL_DIR, a row to pair with")

@@ -51,10 +51,10 @@ def test_the_table_pairs_rows_by_seed_and_says_when_a_difference_is_beyond_the_n
     assert (tmp_path / "cpu_policy_table.md").read_text().strip() == text
 
 
-def test_bc_runs_become_named_rows_and_each_replan_step_count_guidance_smoothing_or_idm_a_copy_of_the_vidar_rows():
+def test_bc_runs_become_named_rows_and_each_replan_step_count_guidance_smoothing_eta_or_idm_a_copy_of_the_vidar_rows():
     import argparse
 
-    table = load().rows(argparse.Namespace(run="R", rerankers="progress", replan="2,4", steps="20", guidance="1,4.5", smooth="3",
+    table = load().rows(argparse.Namespace(run="R", rerankers="progress", replan="2,4", steps="20", guidance="1,4.5", smooth="3", eta="1",
                                            idm_run=["r4k=/runs/idm"], bc_run=["bc10=/runs/a", "/runs/b"],
                                            reranker_row=["low=progress reranker.params.weights={progress:-1.0}"]))
     low = table["vidar_k4_low"]
@@ -72,13 +72,21 @@ def test_bc_runs_become_named_rows_and_each_replan_step_count_guidance_smoothing
     assert "policy.idm_run=/runs/idm" not in table["vidar_k1"]
     assert {"policy.smooth_frames=3", "policy.mode=open_loop", "policy.candidates=1"} <= set(table["vidar_k1_smooth3"])
     assert not any("smooth_frames" in o for o in table["vidar_k1"])
-    assert set(load().rows(argparse.Namespace(run="R", rerankers="", replan="", steps="", guidance="", smooth="", idm_run=[],
+    eta = table["vidar_k4_progress_eta1"]  # stochastic Euler: the base rows' UniPC replaced, not given twice
+    assert {"policy.sampler=euler", "policy.eta=1.0", "policy.candidates=4", "policy.steps=10"} <= set(eta)
+    assert "policy.sampler=unipc" not in eta and [o.partition("=")[0] for o in eta].count("policy.sampler") == 1
+    assert "policy.sampler=unipc" in table["vidar_k1"] and not any("policy.eta" in o for o in table["vidar_k1"])
+    assert list(load().only(table, "vidar_k4_progress_eta1")) == ["vidar_k1", "vidar_k4_progress_eta1"]
+    assert load().only(table, "") == table
+    with pytest.raises(SystemExit, match="--only vidar_k9: not a row"):
+        load().only(table, "vidar_k9")
+    assert set(load().rows(argparse.Namespace(run="R", rerankers="", replan="", steps="", guidance="", smooth="", eta="", idm_run=[],
                                               bc_run=[], reranker_row=[]))) == {"vidar_k1"}
     with pytest.raises(SystemExit, match="NAME=RUN"):
-        load().rows(argparse.Namespace(run="R", rerankers="", replan="", steps="", guidance="", smooth="", idm_run=["/runs/idm"],
+        load().rows(argparse.Namespace(run="R", rerankers="", replan="", steps="", guidance="", smooth="", eta="", idm_run=["/runs/idm"],
                                        bc_run=[], reranker_row=[]))
     with pytest.raises(SystemExit, match="NAME=RERANKER"):
-        load().rows(argparse.Namespace(run="R", rerankers="", replan="", steps="", guidance="", smooth="", idm_run=[], bc_run=[],
+        load().rows(argparse.Namespace(run="R", rerankers="", replan="", steps="", guidance="", smooth="", eta="", idm_run=[], bc_run=[],
                                        reranker_row=["low="]))
 
 

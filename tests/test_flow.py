@@ -1,5 +1,7 @@
 """The rectified-flow maths of vidar/video/flow.py."""
 
+import math
+
 import pytest
 import torch
 from diffusers import FlowMatchEulerDiscreteScheduler
@@ -94,3 +96,52 @@ def test_classifier_free_guidance_scale_one_is_the_conditional_velocity():
     c, u = torch.randn(5), torch.randn(5)
     torch.testing.assert_close(flow.classifier_free_guidance(c, u, 1.0), c)
     torch.testing.assert_close(flow.classifier_free_guidance(c, u, 3.0), u + 3 * (c - u))
+
+
+def two_point_velocity(x, t):
+    """The exact velocity when the data is +1 with chance 0.8 and -1 with 0.2: E[x_1 | x_t] = tanh(t x / (1 - t)^2
+    + log 2)."""
+    t = flow._broadcast(t, x).clamp(max=1 - 1e-6)
+    return (torch.tanh(t * x / (1 - t) ** 2 + math.log(2.0)) - x) / (1 - t)
+
+
+def fresh_noise(shape, seed):
+    return lambda step: flow.seeded_noise(shape, flow.step_seeds([seed], step))[0]
+
+
+def test_stochastic_euler_keeps_the_data_distribution_and_unlike_the_ode_lets_a_sample_change_its_mode():
+    """The ODE maps each noise to one mode by its value alone; with eta > 0 samples still land on -1 or +1 in the
+    data's proportions (0.8 on +1: the marginals kept as the steps shrink), but a sample's fresh noise can carry it
+    to the other mode."""
+    noise = torch.randn(4000, generator=torch.Generator().manual_seed(0))
+    ode = flow.euler_sample(two_point_velocity, noise, steps=30)
+    threshold = noise[ode > 0].min()
+    assert torch.equal(ode > 0, noise >= threshold)  # monotone: the starting noise decides the mode
+    assert abs((ode > 0).float().mean().item() - 0.8) < 0.02
+    for eta in (0.5, 1.0):
+        sample = flow.euler_sample(two_point_velocity, noise, steps=100, eta=eta, step_noise=fresh_noise((4000,), 7))
+        assert ((sample.abs() - 1).abs() < 0.05).float().mean() > 0.97  # on the data
+        assert abs((sample > 0).float().mean().item() - 0.8) < 0.02  # in the data's proportions
+        assert ((sample > 0) != (ode > 0)).float().mean() > 0.15  # the start no longer decides the mode
+    again = flow.euler_sample(two_point_velocity, noise, steps=30, eta=0.5, step_noise=fresh_noise((4000,), 7))
+    torch.testing.assert_close(again, flow.euler_sample(two_point_velocity, noise, steps=30, eta=0.5,
+                                                        step_noise=fresh_noise((4000,), 7)))
+
+
+def test_eta_zero_is_the_euler_ode_and_a_deterministic_sampler_or_a_wrong_eta_is_refused():
+    noise = torch.randn(8, 5, generator=torch.Generator().manual_seed(1))
+    plain = flow.euler_sample(two_point_velocity, noise, steps=6, shift=3.0)
+    torch.testing.assert_close(flow.euler_sample(two_point_velocity, noise, steps=6, shift=3.0, eta=0.0,
+                                                 step_noise=fresh_noise((8, 5), 3)), plain, atol=0, rtol=0)
+    step = flow.stochastic_step(noise, two_point_velocity(noise, torch.full((8,), 0.3)), 0.3, 0.6, 0.0,
+                                torch.randn(8, 5))
+    torch.testing.assert_close(step, flow.euler_step(noise, two_point_velocity(noise, torch.full((8,), 0.3)), 0.3,
+                                                     0.6))
+    with pytest.raises(ConfigError, match="sampler 'unipc' is deterministic; eta=0.5 needs one of: euler"):
+        flow.sampler("unipc", eta=0.5)
+    with pytest.raises(ConfigError, match=r"eta=1.5 must be in \[0, 1\]"):
+        flow.sampler("euler", eta=1.5)
+    with pytest.raises(ConfigError, match="needs step_noise"):
+        flow.euler_sample(two_point_velocity, noise, steps=3, eta=0.5)
+    assert flow.step_seeds([4, 5], 0) != flow.step_seeds([4, 5], 1)
+    assert flow.step_seeds([4, 5], 0)[1] == flow.step_seeds([5], 0)[0]

@@ -21,8 +21,14 @@ from vidar.video.pipeline import VideoPipeline
 
 
 def tiny_dit() -> TinyDiT:
+    """A tiny DiT whose zero-initialised layers (adaLN-zero modulations, the output) are random, as after training:
+    otherwise it predicts the data 0 whatever its input, and every seed samples the same video."""
     torch.manual_seed(0)
-    return TinyDiT(dim=32, depth=1, heads=2, patch_size=(1, 4, 4), text_dim=16, text_layers=1).eval()
+    model = TinyDiT(dim=32, depth=1, heads=2, patch_size=(1, 4, 4), text_dim=16, text_layers=1)
+    for name, parameter in model.named_parameters():
+        if "modulation" in name or name.startswith("final."):
+            torch.nn.init.normal_(parameter, std=0.05)
+    return model.eval()
 
 
 def test_k_seeds_give_k_different_videos_and_a_candidate_does_not_depend_on_k_or_max_batch():
@@ -37,6 +43,23 @@ def test_k_seeds_give_k_different_videos_and_a_candidate_does_not_depend_on_k_or
     assert pipeline.candidates_per_batch(3) == 1
     torch.testing.assert_close(pipeline(first, ["task"], num_frames=4, seeds=[0, 1, 2]), three, atol=1e-5, rtol=1e-4)
     torch.testing.assert_close(three[0, :, 0], first.expand(3, -1, -1, -1), atol=1e-5, rtol=0)  # frame 0 kept
+
+
+def test_stochastic_sampling_is_seeded_per_candidate_and_needs_euler():
+    """eta > 0: a candidate's step noise comes from its own seed, so it does not depend on K or max_batch, repeats
+    exactly, and differs from the ODE's sample of the same seed; a deterministic sampler refuses eta."""
+    first = torch.rand(1, 3, 36, 32) * 2 - 1
+    ode = VideoPipeline(tiny_dit(), steps=4, guidance_scale=2.0, shift=3.0)(first, ["task"], num_frames=4, seeds=[0, 1])
+    pipeline = VideoPipeline(tiny_dit(), steps=4, guidance_scale=2.0, shift=3.0, eta=1.0)
+    two = pipeline(first, ["task"], num_frames=4, seeds=[0, 1])
+    assert not torch.allclose(two[0, 1], ode[0, 1], atol=1e-3)
+    one = pipeline(first, ["task"], num_frames=4, seeds=[1])
+    torch.testing.assert_close(one[0, 0], two[0, 1], atol=1e-5, rtol=1e-4)
+    pipeline.max_batch = 2
+    torch.testing.assert_close(pipeline(first, ["task"], num_frames=4, seeds=[0, 1]), two, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(two[0, :, 0], first.expand(2, -1, -1, -1), atol=1e-5, rtol=0)  # frame 0 kept
+    with pytest.raises(ConfigError, match="sampler 'unipc' is deterministic"):
+        VideoPipeline(tiny_dit(), sampler="unipc", eta=0.5)
 
 
 def test_unipc_and_euler_land_on_the_data_with_an_oracle_velocity():

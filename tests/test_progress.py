@@ -179,3 +179,15 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
     assert math.isfinite(rows["run"]["psnr"]) and math.isfinite(rows["run"]["l1"])
     assert rows["same"]["psnr"] == rows["run"]["psnr"] and rows["same"]["l1"] == rows["run"]["l1"]
     assert (rows["same"]["psnr_diff"], rows["same"]["psnr_lo"], rows["same"]["psnr_hi"]) == (0.0, 0.0, 0.0)
+
+    # bench/candidate_spread.py on the run: K candidates per clip under each sampler setting, paired per clip
+    spec = importlib.util.spec_from_file_location("candidate_spread", ROOT / "bench" / "candidate_spread.py")
+    spread = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(spread)
+    settings = [("euler", "euler", 0.0), ("again", "euler", 0.0), ("eta1", "euler", 1.0)]
+    table, info = spread.measure(str(tmp_path / "run"), settings, candidates=2, per_episode=2, steps=2)
+    assert info["clips"] == 4
+    assert all(table["again"][f"{m} - euler"] == (0.0, 0.0, 0.0) for m in spread.METRICS)  # seeded: the same
+    assert table["eta1"]["spread_pct"] != table["euler"]["spread_pct"]  # the step noise changes the candidates
+    for row in table.values():
+        assert row["l1_best"] <= row["l1_mean"] and row["spread_pct"] >= 0

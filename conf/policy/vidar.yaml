@@ -11,6 +11,7 @@ mode: receding_horizon # open_loop (execute the whole video, then plan again) | 
 replan_every: null     # receding_horizon: frames executed before the next plan; null = half the clip
 num_frames: null       # planned horizon in frames, the observation included; null = the run's data.num_frames
 sampler: null          # euler | unipc; null = the run's video.sampler
+eta: 0.0               # euler only: > 0 samples stochastically (DDIM's eta; 1: ancestral, DDPM); 0 = the ODE
 steps: null            # sampling steps; null = the run's video.sample_steps
 guidance_scale: null   # null = the run's video.guidance_scale
 shift: null            # null = the run's video.sample_shift

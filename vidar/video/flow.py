@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from typing import Literal
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -108,9 +109,39 @@ def seeded_noise(shape: Sequence[int], seeds: Sequence[int], device: torch.devic
     return torch.stack(samples).to(device)
 
 
+def step_seeds(seeds: Sequence[int], step: int) -> list[int]:
+    """The seeds of a stochastic sampler's fresh noise at `step`, one per candidate seed: distinct from the
+    candidates' starting noise and from every other step's, and independent of which candidates share a batch."""
+    return [int(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, int(step) + 1]).generate_state(1)[0]) for seed in seeds]
+
+
 def euler_step(x: Tensor, velocity: Tensor, t: float | Tensor, t_next: float | Tensor) -> Tensor:
     """One explicit Euler step x + (t_next - t) v."""
     return x + (t_next - t) * velocity
+
+
+def stochastic_step(x: Tensor, velocity: Tensor, t: Tensor, t_next: Tensor, eta: float, fresh: Tensor) -> Tensor:
+    """One step of DDIM's stochastic family in this convention (t < t_next < 1).
+
+    The sample's predicted data is x1 = x + (1 - t) v and its noise x0 = x - t v; the step lands on
+    x_next = t_next x1 + sqrt((1 - t_next)^2 - sigma^2) x0 + sigma fresh, `fresh` new Gaussian noise shaped like x,
+    with sigma = eta (1 - t_next) sqrt(1 - (t (1 - t_next) / (t_next (1 - t)))^2). eta = 0 is the Euler step
+    (the ODE); eta = 1 is ancestral (DDPM) sampling: sigma is then the spread of x_next given x_t and the data, so
+    the sampled distribution tends to the ODE's as the steps shrink, while a sample is no longer a function of its
+    starting noise.
+    """
+    t, t_next = torch.as_tensor(t, dtype=x.dtype), torch.as_tensor(t_next, dtype=x.dtype)
+    data, old_noise = x + (1 - t) * velocity, x - t * velocity
+    kept = (t * (1 - t_next) / (t_next * (1 - t))).clamp(max=1.0)
+    sigma = eta * (1 - t_next) * (1 - kept ** 2).sqrt()
+    return t_next * data + ((1 - t_next) ** 2 - sigma ** 2).clamp_min(0).sqrt() * old_noise + sigma * fresh
+
+
+def check_eta(eta: float) -> float:
+    """A stochastic sampler's eta must lie in [0, 1] (0: the deterministic ODE sampler, 1: ancestral)."""
+    if not 0.0 <= float(eta) <= 1.0:
+        raise ConfigError(f"sampler eta={eta} must be in [0, 1]: 0 integrates the ODE, 1 samples ancestrally (DDPM)")
+    return float(eta)
 
 
 def euler_sample(
@@ -120,6 +151,8 @@ def euler_sample(
     shift: float = 1.0,
     clamp: Callable[[Tensor, Tensor], Tensor] | None = None,
     start_step: int = 0,
+    eta: float = 0.0,
+    step_noise: Callable[[int], Tensor] | None = None,
 ) -> Tensor:
     """Integrate dx/dt = v(x, t) from t = 0 (noise) to 1 (data) with Euler steps.
 
@@ -127,15 +160,22 @@ def euler_sample(
     `clamp(x, t)` may overwrite conditioning parts of x after every step (e.g. the first frame).
     `start_step` > 0 skips the grid's first steps: `noise` is then x at time `time_grid(steps, shift)[start_step]`
     (a partly noised sample, `start_time`), and only the remaining `steps - start_step` steps run.
+    `eta` > 0 samples stochastically instead (`stochastic_step`), drawing step i's fresh noise from `step_noise(i)`
+    (shaped like `noise`); the last step lands on the predicted data whatever eta is.
     """
     check_start(steps, start_step)
+    if check_eta(eta) > 0 and step_noise is None:
+        raise ConfigError("stochastic sampling (eta > 0) needs step_noise, the fresh noise of each step")
     grid = time_grid(steps, shift, device=noise.device)
     x = noise
     if clamp is not None:
         x = clamp(x, grid[start_step].expand(x.shape[0]))
     for i in range(start_step, steps):
         t = grid[i].expand(x.shape[0])
-        x = euler_step(x, velocity_fn(x, t), grid[i], grid[i + 1])
+        if eta > 0 and i < steps - 1:
+            x = stochastic_step(x, velocity_fn(x, t), grid[i], grid[i + 1], eta, step_noise(i).to(x))
+        else:
+            x = euler_step(x, velocity_fn(x, t), grid[i], grid[i + 1])
         if clamp is not None:
             x = clamp(x, grid[i + 1].expand(x.shape[0]))
     return x
@@ -188,13 +228,19 @@ def start_time(steps: int, shift: float, start_step: int) -> float:
 
 
 SAMPLERS: dict[str, Callable[..., Tensor]] = {"euler": euler_sample, "unipc": unipc_sample}
-"""Sampler name (config `video.sampler`) -> integrator with euler_sample's signature."""
+"""Sampler name (config `video.sampler`) -> integrator with euler_sample's signature (but eta and step_noise)."""
+
+STOCHASTIC = ("euler",)
+"""The samplers that take eta > 0."""
 
 
-def sampler(name: str) -> Callable[..., Tensor]:
-    """The integrator called `name`; an unknown name lists the choices."""
+def sampler(name: str, eta: float = 0.0) -> Callable[..., Tensor]:
+    """The integrator called `name`; an unknown name lists the choices, and eta > 0 needs a stochastic one."""
     if name not in SAMPLERS:
         raise ConfigError(f"unknown sampler '{name}'; choose one of: {', '.join(SAMPLERS)}")
+    if check_eta(eta) > 0 and name not in STOCHASTIC:
+        raise ConfigError(f"sampler {name!r} is deterministic; eta={eta} needs one of: {', '.join(STOCHASTIC)} "
+                          f"(e.g. policy.sampler=euler), or eta=0")
     return SAMPLERS[name]
 
 

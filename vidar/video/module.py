@@ -183,14 +183,17 @@ class VideoDiffusionModule(L.LightningModule):
     # --- sampling ------------------------------------------------------------------------------
 
     def pipeline(self, steps: int | None = None, guidance_scale: float | None = None, shift: float | None = None,
-                 sampler: str | None = None, max_batch: int | None = None, precision: str = "auto") -> VideoPipeline:
-        """The sampling pipeline over this module's backbone; unset settings are the module's sampling hparams."""
+                 sampler: str | None = None, max_batch: int | None = None, precision: str = "auto",
+                 eta: float = 0.0) -> VideoPipeline:
+        """The sampling pipeline over this module's backbone; unset settings are the module's sampling hparams
+        (`eta` > 0: stochastic Euler sampling, `flow.stochastic_step`)."""
         hp = self.hparams
         return VideoPipeline(
             self.backbone, steps=hp.sample_steps if steps is None else steps,
             guidance_scale=hp.guidance_scale if guidance_scale is None else guidance_scale,
             shift=hp.sample_shift if shift is None else shift, sampler=sampler or hp.sampler,
             max_batch=max_batch, precision=precision, encode_text=self.encode_text, encode_state=self.state_encoder,
+            eta=eta,
         )
 
     @torch.no_grad()

@@ -38,8 +38,10 @@ class VideoPipeline:
 
     `encode_text` defaults to the backbone's own (the LightningModule passes its cached one). Candidate k
     of every prompt starts from the noise of seeds[k], so a candidate does not depend on K, on
-    `max_batch` or on the other prompts in the batch. With `encode_state` (a model trained with
-    `video.state_conditioning`) every call takes the joint state at each first frame, in both guidance branches.
+    `max_batch` or on the other prompts in the batch. `eta` > 0 (Euler only) samples stochastically
+    (`flow.stochastic_step`), each step's fresh noise seeded from seeds[k] too (`flow.step_seeds`). With
+    `encode_state` (a model trained with `video.state_conditioning`) every call takes the joint state at each
+    first frame, in both guidance branches.
     """
 
     def __init__(
@@ -53,6 +55,7 @@ class VideoPipeline:
         precision: str = "auto",
         encode_text: TextEncoder | None = None,
         encode_state: StateTokens | None = None,
+        eta: float = 0.0,
     ) -> None:
         if precision not in PRECISIONS:
             raise ConfigError(f"sampling precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
@@ -60,8 +63,8 @@ class VideoPipeline:
             raise ConfigError(f"max_batch must be a positive number of network rows or null, got {max_batch}")
         self.backbone = backbone
         self.steps, self.guidance_scale, self.shift = int(steps), float(guidance_scale), float(shift)
-        self.integrate = flow.sampler(sampler)
-        self.sampler = sampler
+        self.integrate = flow.sampler(sampler, eta)
+        self.sampler, self.eta = sampler, float(eta)
         self.max_batch = None if max_batch is None else int(max_batch)
         self.precision = precision
         self.encode_text = encode_text or (lambda prompts: backbone.encode_text(list(prompts)))
@@ -113,7 +116,8 @@ class VideoPipeline:
             n_cond = backbone.condition_latent_frames
             condition = condition[:, :, :n_cond].repeat_interleave(k, 0)
             shape = (condition.shape[1], backbone.latent_frames(num_frames), *condition.shape[3:])
-            noise = flow.seeded_noise(shape, [s for row in rows for s in row], device=device, dtype=torch.float32)
+            flat_seeds = [s for row in rows for s in row]
+            noise = flow.seeded_noise(shape, flat_seeds, device=device, dtype=torch.float32)
             text = self.encode_text(list(prompts)).repeat_interleave(k)
             empty = self.encode_text([""]).repeat_interleave(b * k) if self.guided else None
             if states is not None:  # the state token in both branches: an observation, like the first frame
@@ -123,7 +127,7 @@ class VideoPipeline:
             per_batch = self.candidates_per_batch(b * k)
             latents = torch.cat([
                 self._integrate(noise[i:i + per_batch], condition[i:i + per_batch], _rows(text, i, per_batch),
-                                None if empty is None else _rows(empty, i, per_batch))
+                                None if empty is None else _rows(empty, i, per_batch), flat_seeds[i:i + per_batch])
                 for i in range(0, b * k, per_batch)
             ])
             height, width = first_frames.shape[-2:]  # a backbone may pad clips to its VAE's grid
@@ -167,7 +171,8 @@ class VideoPipeline:
             start = flow.interpolate(noise, latents, t0)
             out = torch.cat([
                 self._integrate(start[i:i + per_batch], condition[i:i + per_batch], _rows(text, i, per_batch),
-                                None if empty is None else _rows(empty, i, per_batch), start_step)
+                                None if empty is None else _rows(empty, i, per_batch), list(seeds[i:i + per_batch]),
+                                start_step)
                 for i in range(0, b, per_batch)
             ])
             height, width = clips.shape[-2:]
@@ -175,9 +180,9 @@ class VideoPipeline:
         return video.clamp(-1, 1)[:, :num_frames, :, :height, :width]
 
     def _integrate(self, noise: Tensor, condition: Tensor, text: TextCondition,
-                   empty: TextCondition | None, start_step: int = 0) -> Tensor:
-        """Latents of one batch of candidates: the sampler from noise (or, from `start_step`, a partly noised
-        sample) to data with CFG and the first frame kept."""
+                   empty: TextCondition | None, seeds: Sequence[int], start_step: int = 0) -> Tensor:
+        """Latents of one batch of candidates (one seed each): the sampler from noise (or, from `start_step`, a
+        partly noised sample) to data with CFG and the first frame kept."""
         backbone, n_cond, scale = self.backbone, condition.shape[2], self.guidance_scale
         if empty is not None:
             text = TextCondition.cat(text, empty)
@@ -195,8 +200,12 @@ class VideoPipeline:
             x[:, :, :n_cond] = condition
             return x
 
+        stochastic = {}
+        if self.eta > 0:
+            stochastic = {"eta": self.eta, "step_noise": lambda step: flow.seeded_noise(
+                noise.shape[1:], flow.step_seeds(seeds, step), device=noise.device, dtype=noise.dtype)}
         return self.integrate(velocity, noise, steps=self.steps, shift=self.shift, clamp=keep_condition,
-                              start_step=start_step)
+                              start_step=start_step, **stochastic)
 
     def _check_states(self, states: Tensor | None, b: int) -> None:
         """States where the model needs them, one per first frame, and none where it takes none."""

@@ -29,7 +29,8 @@ def from_parts(module, idm: torch.nn.Module, data: DictConfig, node: DictConfig 
     settings = VidarSettings.from_node(node)
     settings.check_mode()
     pipeline = module.pipeline(steps=settings.steps, guidance_scale=settings.guidance_scale, shift=settings.shift,
-                               sampler=settings.sampler, max_batch=settings.max_batch, precision=settings.precision)
+                               sampler=settings.sampler, max_batch=settings.max_batch, precision=settings.precision,
+                               eta=settings.eta)
     decoder = FrameDecoder(idm, precision=settings.idm_precision)
     return VidarPolicy(
         pipeline, decoder, builders.build_test_time_reranker(settings.reranker, None if run is None else str(run)),

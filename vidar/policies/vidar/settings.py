@@ -39,6 +39,7 @@ class VidarSettings:
     replan_every: int | None
     num_frames: int | None
     sampler: str | None
+    eta: float
     steps: int | None
     guidance_scale: float | None
     shift: float | None

@@ -1,0 +1,46 @@
+"""bench/candidate_spread.py's per-clip metrics on crafted candidates (the run-based path: tests/test_progress.py)."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load():
+    sys.path.insert(0, str(ROOT / "bench"))
+    spec = importlib.util.spec_from_file_location("candidate_spread", ROOT / "bench" / "candidate_spread.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_spread_is_the_mean_pairwise_distance_in_joint_ranges_and_best_of_k_the_closest_candidate():
+    bench = load()
+    joint_range = torch.tensor([2.0, 1.0])
+    actions = torch.zeros(3, 2)  # 3 frames, 2 joints, all zero
+    reads = torch.stack([torch.zeros(3, 2), torch.full((3, 2), 0.1), torch.tensor([[0.2, 0.0]] * 3)])
+    real = torch.zeros(3, 3, 4, 4)
+    videos = torch.stack([real, real + 0.2, real - 0.2])
+    row = bench.per_clip(videos, reads, real, actions, joint_range)
+    # pairs (0,1): (0.05 + 0.1) / 2; (0,2): (0.1 + 0) / 2; (1,2): (0.05 + 0.1) / 2 -> mean 0.0667 of the range
+    assert row["spread_pct"] == pytest.approx(100 * (0.075 + 0.05 + 0.075) / 3)
+    assert row["l1_mean"] == pytest.approx((0.0 + 0.1 + 0.1) / 3) and row["l1_best"] == 0.0
+    exact = 10 * math.log10(4 / 1e-10)  # an exact match: the error floored at 1e-10
+    assert row["psnr"] == pytest.approx((exact + 2 * 10 * math.log10(4 / 0.04)) / 3)
+    same = bench.per_clip(torch.stack([real, real]), torch.stack([actions, actions]), real, actions, joint_range)
+    assert same["spread_pct"] == 0.0 and same["psnr_between"] == pytest.approx(exact)
+
+
+def test_a_setting_is_name_sampler_and_eta():
+    bench = load()
+    assert bench.parse_setting("eta1=euler:1") == ("eta1", "euler", 1.0)
+    assert bench.parse_setting("unipc=unipc") == ("unipc", "unipc", 0.0)
+    with pytest.raises(SystemExit, match="NAME=SAMPLER:ETA"):
+        bench.parse_setting("bad=euler:x")
