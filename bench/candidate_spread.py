@@ -9,13 +9,16 @@ steps, the run's guidance and shift) and the run's IDM reads each imagined frame
   `consensus` reranker's distance; frames 1..T-1, joints averaged): what a reranker has to choose between;
 - PSNR between candidates: the mean PSNR of one candidate's frames against another's (higher: more alike);
 - PSNR: the imagined frames against the real future (mean over candidates);
-- L1 mean: the decoded actions against the recorded ones (real units, mean over candidates), and L1 best of K:
-  the candidate closest to the recorded actions, a pick no reranker can beat on this clip's recorded future.
+- L1 mean: the decoded actions against the recorded ones (real units, mean over candidates: a random pick's
+  expectation), L1 best of K: the candidate closest to the recorded actions, a pick no reranker can beat on this
+  clip's recorded future, and L1 of the mean of K: the K candidates' decoded actions averaged frame by frame;
+- with `--rerankers`, L1 of each reranker's pick (`vidar.rerank`, built as the policy builds it, the run's IDM
+  decoding), paired against L1 mean: an offline view of whether it finds the better candidates.
 Each setting but the first is paired clip by clip against the first (mean difference and 95% bootstrap interval).
 Nothing trains; CPU threads are torch's.
 
 Run: python bench/candidate_spread.py --run RUN [--setting unipc=unipc:0 --setting eta1=euler:1 ...]
-     [--candidates 4 --clips 4 --steps 10]
+     [--candidates 4 --clips 4 --steps 10] [--rerankers progress,consensus,action,heuristic]
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ from cpu_policy import paired  # noqa: E402
 from idm_decoding_gap import clips  # noqa: E402
 
 DEFAULT_SETTINGS = ("unipc=unipc:0", "euler=euler:0", "eta0.5=euler:0.5", "eta1=euler:1")
-METRICS = ("spread_pct", "psnr_between", "psnr", "l1_mean", "l1_best")
+METRICS = ("spread_pct", "psnr_between", "psnr", "l1_mean", "l1_best", "l1_of_mean")
 
 
 def parse_setting(entry: str) -> tuple[str, str, float]:
@@ -69,17 +72,42 @@ def per_clip(videos: torch.Tensor, reads: torch.Tensor, real: torch.Tensor, acti
         "psnr": float(np.mean([psnr(videos[i], real) for i in range(k)])),
         "l1_mean": float(l1.mean()),
         "l1_best": float(l1.min()),
+        "l1_of_mean": float((reads.mean(0) - actions).abs().mean()),
     }
 
 
+def picks_l1(rerankers: dict, videos: torch.Tensor, first: torch.Tensor, prompt: str, reads: torch.Tensor,
+             actions: torch.Tensor, decode, fps: float, spec) -> dict[str, float]:
+    """Each reranker's pick among one clip's K videos [K, T, 3, H, W] (frame 0 the observation `first`) and the L1
+    of its decoded actions [K, T-1, A] against the recorded ones [T-1, A]."""
+    from vidar.rerank.base import Candidates, checked_ranking
+
+    l1 = (reads - actions).abs().mean(dim=(1, 2))
+    out = {}
+    for name, reranker in rerankers.items():
+        candidates = Candidates(videos, first, prompt, fps, spec, decode=decode)
+        out[f"l1_pick_{name}"] = float(l1[checked_ranking(reranker, candidates).best])
+    return out
+
+
 def measure(run: str, settings: list[tuple[str, str, float]], candidates: int = 4, per_episode: int = 4,
-            steps: int = 10) -> tuple[dict[str, dict[str, float]], dict[str, float]]:
+            steps: int = 10, rerankers: tuple[str, ...] = ()) -> tuple[dict[str, dict[str, float]], dict[str, float]]:
     """(setting name -> metric -> mean over clips, with `<metric> - <first setting>` paired intervals for the
-    others; {clips, sample_s per setting})."""
+    others, and for each of `rerankers` `l1_pick_<name>` and its `l1_pick_<name> - l1_mean` clip by clip;
+    {clips, sample_s per setting})."""
+    from vidar import builders
+    from vidar.paths import config_dir
+    from vidar.policies.frames import FrameDecoder
+    from omegaconf import OmegaConf
+
     module, cfg = load_video(run, device="cpu")
     idm, _ = load_idm(run, device="cpu")
     items = clips(run, cfg, per_episode)
-    limits = run_embodiment(run, cfg).action_limits
+    spec = run_embodiment(run, cfg)
+    judges = {name: builders.build_test_time_reranker(OmegaConf.load(config_dir() / "reranker" / f"{name}.yaml"), run)
+              for name in rerankers}
+    decode = FrameDecoder(idm)
+    limits = spec.action_limits
     if limits is None:
         raise SystemExit(f"{run}'s embodiment gives no joint limits: the spread is measured in fractions of them")
     joint_range = (torch.tensor(limits[1]) - torch.tensor(limits[0])).float().clamp_min(1e-6)
@@ -95,10 +123,13 @@ def measure(run: str, settings: list[tuple[str, str, float]], candidates: int = 
             states = torch.stack([item["qpos"][0] for item in items]) if pipeline.uses_state else None
             videos = pipeline(real[:, 0], prompts, real.shape[1], seeds=list(range(candidates)), states=states)
         info[f"sample_s {name}"] = time.perf_counter() - start
-        videos = videos[:, :, 1:]  # [B, K, T-1, ...]: frame 0 is the shared observation
-        reads = idm.predict(videos.flatten(0, 2)).view(*videos.shape[:3], -1)
-        rows = [per_clip(videos[b], reads[b], real[b, 1:], actions[b, 1:], joint_range) for b in range(len(items))]
-        scores[name] = {metric: np.array([row[metric] for row in rows]) for metric in METRICS}
+        future = videos[:, :, 1:]  # [B, K, T-1, ...]: frame 0 is the shared observation
+        reads = idm.predict(future.flatten(0, 2)).view(*future.shape[:3], -1)
+        rows = [per_clip(videos[b, :, 1:], reads[b], real[b, 1:], actions[b, 1:], joint_range)
+                | picks_l1(judges, videos[b], real[b, 0], prompts[b], reads[b], actions[b, 1:], decode,
+                           float(cfg.data.fps), spec)
+                for b in range(len(items))]
+        scores[name] = {metric: np.array([row[metric] for row in rows]) for metric in rows[0]}
     first = settings[0][0]
     table = {}
     for name, values in scores.items():
@@ -106,6 +137,8 @@ def measure(run: str, settings: list[tuple[str, str, float]], candidates: int = 
         if name != first:
             for metric in METRICS:
                 table[name][f"{metric} - {first}"] = paired(values[metric], scores[first][metric])
+        for metric in [m for m in values if m.startswith(("l1_pick_", "l1_of_mean", "l1_best"))]:
+            table[name][f"{metric} - l1_mean"] = paired(values[metric], values["l1_mean"])
     return table, info
 
 
@@ -117,13 +150,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--candidates", type=int, default=4, help="K candidates per clip (seeds 0..K-1)")
     parser.add_argument("--clips", type=int, default=4, help="evenly spread clips per held-out episode")
     parser.add_argument("--steps", type=int, default=10, help="sampling steps (the recipe's policy: 10)")
+    parser.add_argument("--rerankers", default="", help="comma-separated rerankers whose picks' L1 to score")
     args = parser.parse_args(argv)
     if args.candidates < 2:
         raise SystemExit("--candidates must be at least 2: the spread is between candidates")
     settings = [parse_setting(entry) for entry in (args.setting or DEFAULT_SETTINGS)]
     if len({name for name, _, _ in settings}) != len(settings):
         raise SystemExit("--setting names must differ")
-    table, info = measure(args.run, settings, args.candidates, args.clips, args.steps)
+    judges = tuple(filter(None, args.rerankers.split(",")))
+    table, info = measure(args.run, settings, args.candidates, args.clips, args.steps, judges)
     first = settings[0][0]
     print(f"{info['clips']} held-out clips, K = {args.candidates}, {args.steps} steps; paired per clip against "
           f"{first} (95% bootstrap interval)")
@@ -138,6 +173,14 @@ def main(argv: list[str] | None = None) -> None:
                             ("l1_best", "{:+.4f} ({:+.4f}, {:+.4f})")):
             cells.append("-" if name == first else fmt.format(*row[f"{metric} - {first}"]))
         print(f"| {name} ({sampler}, eta {eta:g}) | " + " | ".join(cells) + " |")
+
+    picks = ["l1_best", "l1_of_mean", *(f"l1_pick_{name}" for name in judges)]
+    print("\nL1 of one action choice per clip, against a random pick's expectation (L1 mean), clip by clip (95% CI):")
+    print("| setting | L1 mean | " + " | ".join(picks) + " |\n|---|---|" + "---|" * len(picks))
+    for name, _, _ in settings:
+        row = table[name]
+        print(f"| {name} | {row['l1_mean']:.4f} | " + " | ".join(
+            "{:.4f} ({:+.4f}; {:+.4f}, {:+.4f})".format(row[p], *row[f"{p} - l1_mean"]) for p in picks) + " |")
 
 
 if __name__ == "__main__":

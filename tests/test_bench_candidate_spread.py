@@ -32,6 +32,7 @@ def test_spread_is_the_mean_pairwise_distance_in_joint_ranges_and_best_of_k_the_
     # pairs (0,1): (0.05 + 0.1) / 2; (0,2): (0.1 + 0) / 2; (1,2): (0.05 + 0.1) / 2 -> mean 0.0667 of the range
     assert row["spread_pct"] == pytest.approx(100 * (0.075 + 0.05 + 0.075) / 3)
     assert row["l1_mean"] == pytest.approx((0.0 + 0.1 + 0.1) / 3) and row["l1_best"] == 0.0
+    assert row["l1_of_mean"] == pytest.approx((0.1 + 0.1 / 3) / 2)  # the reads' mean: 0.1 and 0.033 per frame
     exact = 10 * math.log10(4 / 1e-10)  # an exact match: the error floored at 1e-10
     assert row["psnr"] == pytest.approx((exact + 2 * 10 * math.log10(4 / 0.04)) / 3)
     same = bench.per_clip(torch.stack([real, real]), torch.stack([actions, actions]), real, actions, joint_range)

@@ -185,9 +185,11 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
     spread = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(spread)
     settings = [("euler", "euler", 0.0), ("again", "euler", 0.0), ("eta1", "euler", 1.0)]
-    table, info = spread.measure(str(tmp_path / "run"), settings, candidates=2, per_episode=2, steps=2)
-    assert info["clips"] == 4
+    table, info = spread.measure(str(tmp_path / "run"), settings, candidates=2, per_episode=2, steps=2,
+                                 rerankers=("progress", "random"))
+    assert info["clips"] == 4 and "l1_pick_progress - l1_mean" in table["eta1"]
     assert all(table["again"][f"{m} - euler"] == (0.0, 0.0, 0.0) for m in spread.METRICS)  # seeded: the same
     assert table["eta1"]["spread_pct"] != table["euler"]["spread_pct"]  # the step noise changes the candidates
     for row in table.values():
-        assert row["l1_best"] <= row["l1_mean"] and row["spread_pct"] >= 0
+        assert row["l1_best"] <= min(row["l1_pick_progress"], row["l1_pick_random"], row["l1_mean"])
+        assert row["spread_pct"] >= 0
