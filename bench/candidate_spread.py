@@ -12,6 +12,9 @@ steps, the run's guidance and shift) and the run's IDM reads each imagined frame
 - L1 mean: the decoded actions against the recorded ones (real units, mean over candidates: a random pick's
   expectation), L1 best of K: the candidate closest to the recorded actions, a pick no reranker can beat on this
   clip's recorded future, and L1 of the mean of K: the K candidates' decoded actions averaged frame by frame;
+- shared error: the share of a candidate's squared decoding error that all K share (the error of their mean,
+  less its sampling part: |mean - recorded|^2 - s^2 / K, s^2 the candidates' variance about their mean, over
+  the mean squared error of one candidate): what no choice among them, nor their mean, can remove;
 - with `--rerankers`, L1 of each reranker's pick (`vidar.rerank`, built as the policy builds it, the run's IDM
   decoding), paired against L1 mean: an offline view of whether it finds the better candidates.
 Each setting but the first is paired clip by clip against the first (mean difference and 95% bootstrap interval).
@@ -39,7 +42,7 @@ from cpu_policy import paired  # noqa: E402
 from idm_decoding_gap import clips  # noqa: E402
 
 DEFAULT_SETTINGS = ("unipc=unipc:0", "euler=euler:0", "eta0.5=euler:0.5", "eta1=euler:1")
-METRICS = ("spread_pct", "psnr_between", "psnr", "l1_mean", "l1_best", "l1_of_mean")
+METRICS = ("spread_pct", "psnr_between", "psnr", "l1_mean", "l1_best", "l1_of_mean", "shared_error_pct")
 
 
 def parse_setting(entry: str) -> tuple[str, str, float]:
@@ -73,7 +76,19 @@ def per_clip(videos: torch.Tensor, reads: torch.Tensor, real: torch.Tensor, acti
         "l1_mean": float(l1.mean()),
         "l1_best": float(l1.min()),
         "l1_of_mean": float((reads.mean(0) - actions).abs().mean()),
+        "shared_error_pct": 100 * shared_error(reads, actions),
     }
+
+
+def shared_error(reads: torch.Tensor, actions: torch.Tensor) -> float:
+    """The share of one candidate's mean squared error [K, T, A] against `actions` [T, A] that the K candidates
+    share: (|mean - actions|^2 - s^2 / K) / MSE, with s^2 the unbiased variance of the candidates about their mean
+    (the identity mean_k |c_k - a|^2 = |mean - a|^2 + (K - 1) / K s^2 splits the error in two)."""
+    k = reads.shape[0]
+    mean = reads.mean(0)
+    mse = float(((reads - actions) ** 2).mean())
+    variance = float(((reads - mean) ** 2).sum(0).mean()) / max(k - 1, 1)
+    return (float(((mean - actions) ** 2).mean()) - variance / k) / max(mse, 1e-12)
 
 
 def picks_l1(rerankers: dict, videos: torch.Tensor, first: torch.Tensor, prompt: str, reads: torch.Tensor,
@@ -163,12 +178,13 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{info['clips']} held-out clips, K = {args.candidates}, {args.steps} steps; paired per clip against "
           f"{first} (95% bootstrap interval)")
     print("| setting | sampling s | spread % of range | PSNR between candidates | PSNR vs real | L1 mean | L1 best of K "
-          f"| spread - {first} | PSNR vs real - {first} | L1 best - {first} |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          f"| shared error % | spread - {first} | PSNR vs real - {first} | L1 best - {first} |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name, sampler, eta in settings:
         row = table[name]
         cells = [f"{info[f'sample_s {name}']:.0f}", f"{row['spread_pct']:.2f}", f"{row['psnr_between']:.2f}",
-                 f"{row['psnr']:.2f}", f"{row['l1_mean']:.4f}", f"{row['l1_best']:.4f}"]
+                 f"{row['psnr']:.2f}", f"{row['l1_mean']:.4f}", f"{row['l1_best']:.4f}",
+                 f"{row['shared_error_pct']:.0f}"]
         for metric, fmt in (("spread_pct", "{:+.2f} ({:+.2f}, {:+.2f})"), ("psnr", "{:+.2f} ({:+.2f}, {:+.2f})"),
                             ("l1_best", "{:+.4f} ({:+.4f}, {:+.4f})")):
             cells.append("-" if name == first else fmt.format(*row[f"{metric} - {first}"]))

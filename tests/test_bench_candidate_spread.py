@@ -39,6 +39,18 @@ def test_spread_is_the_mean_pairwise_distance_in_joint_ranges_and_best_of_k_the_
     assert same["spread_pct"] == 0.0 and same["psnr_between"] == pytest.approx(exact)
 
 
+def test_the_shared_error_is_what_no_choice_among_the_candidates_removes():
+    bench = load()
+    actions = torch.zeros(50, 3)
+    offset = torch.full((50, 3), 0.3)  # every candidate off by the same 0.3: all of the error shared
+    assert bench.shared_error(torch.stack([offset] * 4), actions) == pytest.approx(1.0)
+    generator = torch.Generator().manual_seed(0)
+    noise = torch.randn(4000, 50, 3, generator=generator)  # independent errors of mean 0: none shared
+    assert abs(bench.shared_error(noise, actions)) < 0.01
+    both = offset + torch.randn(400, 50, 3, generator=generator) * 0.3  # bias^2 = variance: half shared
+    assert bench.shared_error(both, actions) == pytest.approx(0.5, abs=0.03)
+
+
 def test_a_setting_is_name_sampler_and_eta():
     bench = load()
     assert bench.parse_setting("eta1=euler:1") == ("eta1", "euler", 1.0)
