@@ -12,8 +12,8 @@ reused, and one with fewer is run again, which resumes its evaluation from its e
   (lever 5 of the issue), and <vidar row>_cfg<G>, sampling with classifier-free guidance scale G, for each G
   of `--guidance` (1: no guidance, one network pass a step instead of two), <vidar row>_smooth<W>, each
   executed action the mean of the IDM's reads of W imagined frames (policy.smooth_frames), for each W of
-  `--smooth`, <vidar row>_eta<E>, sampled by stochastic Euler (`policy.sampler=euler policy.eta=E`, 10 steps:
-  more diverse candidates for test-time scaling) for each E of `--eta`, and <vidar row>_idm_<NAME>, the
+  `--smooth`, <vidar row>_eta<E>, sampled by stochastic Euler (`policy.sampler=euler policy.eta=E`, 10 steps;
+  the candidate-diversity lever) for each E of `--eta`, and <vidar row>_idm_<NAME>, the
   frames decoded by the IDM of another run, for each `--idm-run NAME=RUN` (the IDM lever: the same video model,
   another inverse dynamics model);
 - bc (or NAME): the direct visuomotor baseline of each `--bc-run [NAME=]RUN` (a `train target=bc` run).

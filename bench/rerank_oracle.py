@@ -261,7 +261,7 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--sampler", default="unipc")
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--eta", type=float, default=0.0,
-                        help="stochastic sampling (policy.eta, with --sampler euler): more diverse candidates")
+                        help="stochastic sampling (policy.eta; needs --sampler euler)")
     parser.add_argument("--max-steps", type=int, default=400)
     parser.add_argument("--progress-model", default=None, help="default: RUN/progress/weights.safetensors")
     parser.add_argument("--against", action="append", default=[], help="NAME=EVAL_DIR, a row to pair with")
