@@ -98,11 +98,9 @@ def picks_l1(rerankers: dict, videos: torch.Tensor, first: torch.Tensor, prompt:
     from vidar.rerank.base import Candidates, checked_ranking
 
     l1 = (reads - actions).abs().mean(dim=(1, 2))
-    out = {}
-    for name, reranker in rerankers.items():
-        candidates = Candidates(videos, first, prompt, fps, spec, decode=decode)
-        out[f"l1_pick_{name}"] = float(l1[checked_ranking(reranker, candidates).best])
-    return out
+    candidates = Candidates(videos, first, prompt, fps, spec, decode=decode)  # decoded once, for every reranker
+    return {f"l1_pick_{name}": float(l1[checked_ranking(reranker, candidates).best])
+            for name, reranker in rerankers.items()}
 
 
 def measure(run: str, settings: list[tuple[str, str, float]], candidates: int = 4, per_episode: int = 4,
