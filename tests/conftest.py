@@ -16,6 +16,21 @@ from vidar.paths import config_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 
+
+def load_bench(name: str):
+    """bench/<name>.py as a module (the benches are scripts, not a package); bench/ goes on sys.path first, since
+    some import their siblings (`from cpu_policy import paired`)."""
+    import importlib.util
+
+    folder = str(ROOT / "bench")
+    if folder not in sys.path:
+        sys.path.insert(0, folder)
+    spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 # Small enough for 2 CPU cores: 4 frames of 48x32 (tiny DiT patches of 8x8), a few steps.
 TINY_DATA = [
     "data=synthetic", "callbacks=default", "data.num_frames=4", "data.height=48", "data.width=32", "data.batch_size=2", "data.samples_per_episode=2",

@@ -2,23 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import load_bench
 
 
 def load():
-    sys.path.insert(0, str(ROOT / "bench"))
-    spec = importlib.util.spec_from_file_location("candidate_spread", ROOT / "bench" / "candidate_spread.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_bench("candidate_spread")
 
 
 def test_spread_is_the_mean_pairwise_distance_in_joint_ranges_and_best_of_k_the_closest_candidate():

@@ -9,14 +9,13 @@ from pathlib import Path
 
 import pytest
 
+from conftest import load_bench
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def load():
-    spec = importlib.util.spec_from_file_location("cpu_policy", ROOT / "bench" / "cpu_policy.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_bench("cpu_policy")
 
 
 def results(max_rewards: list[int], clipped: tuple[int, int] | None = None) -> dict:

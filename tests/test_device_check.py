@@ -2,17 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import load_bench
 
 
 def test_the_device_check_runs_every_part_and_writes_its_figures(tmp_path):
-    spec = importlib.util.spec_from_file_location("device_check", ROOT / "bench" / "device_check.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_bench("device_check")
     report = module.main(["--tiny", "--out", str(tmp_path / "check.json")])
     assert json.loads((tmp_path / "check.json").read_text()) == json.loads(json.dumps(report))
     for precision in ("fp32", "bf16"):

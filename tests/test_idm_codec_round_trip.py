@@ -184,11 +184,9 @@ def test_the_datamodule_wraps_training_frames_before_augmentation_and_scores_the
 
 
 def test_the_round_trip_bench_times_both_ways_at_tiny_size():
-    import importlib.util
+    from conftest import load_bench
 
-    spec = importlib.util.spec_from_file_location("bench_idm_train", Path(__file__).parents[1] / "bench" / "bench_idm_train.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_bench("bench_idm_train")
     rows = bench.round_trip_rows(16, 16, batch=2, frames=4, steps=1, warmup=0)
     assert [row.split(" | ")[0] for row in rows] == ["| rendered frames", "| round trip on every batch",
                                                     "| round trip precomputed"]

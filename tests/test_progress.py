@@ -3,10 +3,8 @@ random pick it is compared with."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-from pathlib import Path
 
 import pytest
 import torch
@@ -21,8 +19,6 @@ from vidar.progress import ProgressModel, ProgressModule, load_progress_model
 from vidar.rerank.base import Candidates, checked_ranking
 from vidar.rerank.progress import ProgressReranker
 from vidar.rerank.random_pick import RandomReranker
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_each_frame_is_labelled_with_its_progress_through_the_episode(tmp_path):
@@ -130,7 +126,7 @@ def test_the_random_pick_is_seeded_and_uses_every_index():
 
 
 def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(compose_config, tmp_path):
-    from conftest import LATENT, TINY_DATA
+    from conftest import LATENT, TINY_DATA, load_bench
 
     # the experiment has no pre-training mixture and chooses latent_dit itself
     tiny = [o for o in [*TINY_DATA, *LATENT] if not o.startswith(("data.mixture", "backbone="))]
@@ -156,9 +152,7 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
     assert (tmp_path / "run" / "progress" / "weights.safetensors").is_file()
 
     # bench/idm_decoding_gap.py on the run: its IDM on real, codec round-tripped and imagined held-out frames
-    spec = importlib.util.spec_from_file_location("idm_decoding_gap", ROOT / "bench" / "idm_decoding_gap.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_bench("idm_decoding_gap")
     info, table = bench.measure(str(tmp_path / "run"), {"run": str(tmp_path / "run"), "same": str(tmp_path / "run")},
                                 per_episode=2, steps=2, strengths=(0.5,), windows=(1, 3))
     assert table["same"].pop("imagined - run") == (0.0, 0.0, 0.0)  # the same IDM, paired on the same frames
@@ -181,9 +175,7 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
     assert (rows["same"]["psnr_diff"], rows["same"]["psnr_lo"], rows["same"]["psnr_hi"]) == (0.0, 0.0, 0.0)
 
     # bench/candidate_spread.py on the run: K candidates per clip under each sampler setting, paired per clip
-    spec = importlib.util.spec_from_file_location("candidate_spread", ROOT / "bench" / "candidate_spread.py")
-    spread = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(spread)
+    spread = load_bench("candidate_spread")
     settings = [("euler", "euler", 0.0), ("again", "euler", 0.0), ("eta1", "euler", 1.0)]
     table, info = spread.measure(str(tmp_path / "run"), settings, candidates=2, per_episode=2, steps=2,
                                  rerankers=("progress", "random"))
