@@ -43,7 +43,8 @@ def test_collected_episodes_read_back_and_a_rerun_resumes_without_rewriting(tmp_
 
     monkeypatch.setattr(experts, "record_expert_episode", must_not_run)
     again = collect_episodes("transfer_cube", out, episodes=1, seed=0, frame_stride=10, progress=False, **SMALL)
-    assert again["episodes"] == 1 and again["seeds"] == {"0": 0} and len(again["runs"]) == 2
+    assert again["episodes"] == 1 and again["seeds"] == {"0": 0} and len(again["runs"]) == 1
+    assert json.loads((out / "collect.json").read_text())["runs"] == on_disk["runs"]  # a call with nothing to do logs no run
     assert files[0].stat().st_mtime_ns == stamp
 
 

@@ -124,7 +124,7 @@ def collect_episodes(
             "fps": float(FPS) / int(frame_stride),
             "wall_time_s": round(float(state.get("wall_time_s", 0.0)) + wall, 3),
             "frames_per_second": run["frames_per_second"],
-            "runs": [*state.get("runs", []), run],
+            "runs": [*state.get("runs", []), *([run] if todo else [])],  # a call with nothing to collect is no run
         }
 
     bar = tqdm(total=int(episodes), initial=int(episodes) - len(todo), desc=f"collect {task}", unit="ep",
