@@ -24,10 +24,15 @@ Every version's PSNR against the real frames is printed once. With `--against NA
 comparison of video models: another run trained on the same data, e.g. with `video.state_conditioning`), each
 such run's video model also imagines every clip with the same seeds, and a second table gives every video
 model's PSNR and imagined L1 (decoded by `--run`'s IDM), clip by clip paired against `--run`'s: the mean
-difference over the clips with a 95% bootstrap interval. Nothing here trains; CPU threads are torch's.
+difference over the clips with a 95% bootstrap interval. With `--nearest N` that table also has a row for recall:
+each held-out clip's nearest training clip (by first frame, among N evenly spread starts per training episode),
+its recorded frames and actions standing for imagined ones; and every video model is scored against that clip too
+(the PSNR of its imagined frames and the L1 of its decoded actions against the nearest clip's), which tells a
+model that follows the new scene from one that recalls a demonstration. Nothing here trains; CPU threads are
+torch's.
 
 Run: python bench/idm_decoding_gap.py --run RUN [--idm-run rt=IDM_RUN ...] [--against state=RUN_S ...]
-     [--reimagine 0.3 ...] [--smooth 3 ...] [--clips 4 --samples 1 --steps 10]
+     [--nearest 40] [--reimagine 0.3 ...] [--smooth 3 ...] [--clips 4 --samples 1 --steps 10]
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from vidar.data.clips import ClipDataset
 from vidar.data.datamodule import VideoDataModule
 from vidar.data.sources import target_source
 from vidar.policies.frames import smooth_over_frames
@@ -49,19 +55,41 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from cpu_policy import paired  # noqa: E402
 
 
-def clips(run: str, cfg, per_episode: int) -> list[dict]:
-    """The run's held-out clips (fixed, evenly spread starts) with their recorded actions."""
+def split(run: str, cfg, per_episode: int) -> VideoDataModule:
+    """The run's target data, split as it trained: `per_episode` evenly spread clips of each held-out episode."""
     d = cfg.data
     data = VideoDataModule([target_source(d)], num_frames=d.num_frames, fps=d.fps, height=d.height, width=d.width,
                            batch_size=1, val_episodes=d.val_episodes, samples_per_episode=per_episode,
                            embodiment=run_embodiment(run, cfg))
     data.setup()
+    return data
+
+
+def clips(run: str, cfg, per_episode: int) -> list[dict]:
+    """The run's held-out clips (fixed, evenly spread starts) with their recorded actions."""
+    data = split(run, cfg, per_episode)
     if data.val_set is None:
         raise SystemExit(f"{run} holds out no episodes (data.val_episodes=0): no clips to score on")
     items = [data.val_set[i] for i in range(len(data.val_set))]
     if "actions" not in items[0]:
         raise SystemExit(f"the clips of {run} carry no actions: nothing to score an IDM against")
     return items
+
+
+def training_clips(run: str, cfg, starts: int) -> ClipDataset:
+    """The clips the run's video model trained on, at `starts` evenly spread start frames per training episode."""
+    d, train = cfg.data, split(run, cfg, 1).train_sets[0]
+    return ClipDataset(train.store.episodes, d.num_frames, d.fps, d.height, d.width, instruction=train.store.instruction,
+                       embodiment=train.store.embodiment, samples_per_episode=starts, random_start=False,
+                       episode_cache_mb=256)
+
+
+def nearest_clips(items: list[dict], library) -> list[dict]:
+    """For each clip of `items`, the clip of `library` whose first frame is nearest (Euclidean, in pixels): what a
+    video model that only recalled its training data would imagine from that first frame."""
+    firsts = torch.stack([library[i]["video"][0] for i in range(len(library))]).flatten(1)
+    nearest = torch.cdist(torch.stack([item["video"][0] for item in items]).flatten(1), firsts).argmin(1)
+    return [library[int(i)] for i in nearest]
 
 
 def imagine(module, items: list[dict], samples: int, steps: int) -> torch.Tensor:
@@ -169,15 +197,23 @@ def measure(run: str, idms: dict[str, str], per_episode: int = 4, samples: int =
 
 
 def compare_video_models(run: str, against: dict[str, str], per_episode: int = 4, samples: int = 1,
-                         steps: int = 10) -> dict[str, dict[str, float]]:
+                         steps: int = 10, nearest: int = 0) -> dict[str, dict[str, float]]:
     """Video model name ("run" and each of `against`) -> mean imagined PSNR and L1 (decoded by `run`'s IDM) over
     `run`'s held-out clips, and for each of `against` the paired per-clip differences against "run" with their
-    95% bootstrap intervals (`psnr_diff`, `psnr_lo`, `psnr_hi`, `l1_diff`, ...)."""
+    95% bootstrap intervals (`psnr_diff`, `psnr_lo`, `psnr_hi`, `l1_diff`, ...).
+
+    With `nearest` > 0, each held-out clip's nearest training clip (`nearest_clips`, among `nearest` evenly spread
+    starts per training episode of `run`) is a row too, "nearest demonstration": its recorded frames as the
+    imagined ones, its recorded actions as the decoded ones, paired against "run" like the others. Every video
+    model's row then also has `psnr_nearest` and `l1_nearest`: its imagined frames' PSNR against the nearest
+    clip's frames, and its decoded actions' L1 against the nearest clip's actions. A model that recalls its
+    training data rather than following the new scene is nearer the nearest clip than the real future."""
     torch.manual_seed(0)
     module, cfg = load_video(run, device="cpu")
     items = clips(run, cfg, per_episode)
     idm, _ = load_idm(run, device="cpu")
     targets = imagined_actions(items, samples)
+    neighbours = nearest_clips(items, training_clips(run, cfg, nearest)) if nearest > 0 else None
     per_clip = {}
     for name, video_run in {"run": run, **against}.items():
         if name != "run":
@@ -187,12 +223,21 @@ def compare_video_models(run: str, against: dict[str, str], per_episode: int = 4
                 raise SystemExit(f"--against {name}={video_run}: its clips (frames, fps, height, width) {shape[1]} "
                                  f"are not {run}'s {shape[0]}; compare video models trained on the same clips")
         imagined = imagine(module, items, samples, steps)
-        psnr = frame_psnr(imagined, items, samples).view(len(items), -1).mean(1)
-        l1 = (idm.predict(imagined) - targets).abs().view(len(items), -1).mean(1)
-        per_clip[name] = {"psnr": psnr.numpy(), "l1": l1.numpy()}
+        reads = idm.predict(imagined)
+        per_clip[name] = {"psnr": frame_psnr(imagined, items, samples).view(len(items), -1).mean(1).numpy(),
+                          "l1": (reads - targets).abs().view(len(items), -1).mean(1).numpy()}
+        if neighbours is not None:
+            per_clip[name]["psnr_nearest"] = frame_psnr(imagined, neighbours, samples).view(len(items), -1).mean(1).numpy()
+            per_clip[name]["l1_nearest"] = (reads - imagined_actions(neighbours, samples)).abs().view(
+                len(items), -1).mean(1).numpy()
+    if neighbours is not None:  # the training clip recalled as it was recorded
+        recalled = torch.stack([clip["video"][1:] for clip in neighbours]).flatten(0, 1)
+        per_clip["nearest demonstration"] = {
+            "psnr": frame_psnr(recalled, items, 1).view(len(items), -1).mean(1).numpy(),
+            "l1": (imagined_actions(neighbours, 1) - imagined_actions(items, 1)).abs().view(len(items), -1).mean(1).numpy()}
     rows = {}
     for name, scores in per_clip.items():
-        row = {"psnr": float(scores["psnr"].mean()), "l1": float(scores["l1"].mean())}
+        row = {key: float(values.mean()) for key, values in scores.items()}
         if name != "run":
             for key in ("psnr", "l1"):
                 row[f"{key}_diff"], row[f"{key}_lo"], row[f"{key}_hi"] = paired(scores[key], per_clip["run"][key])
@@ -224,6 +269,9 @@ def main(argv: list[str] | None = None) -> None:
                         help="W: also score the reads smoothed over W frames, as policy.smooth_frames=W executes them")
     parser.add_argument("--reimagine", action="append", type=float, default=[],
                         help="S: also score the clips re-imagined at strength S (idm.train.reimagined.strength)")
+    parser.add_argument("--nearest", type=int, default=0, metavar="N",
+                        help="also score each held-out clip's nearest training clip (of N evenly spread starts per "
+                             "training episode) as a video model that recalls its data, and every model against it")
     args = parser.parse_args(argv)
     against = named_runs(args.against, "--against", {}, "a video/ stage trained on the same data")
     idms = named_runs(args.idm_run, "--idm-run", {"run": args.run}, "an idm/ stage")
@@ -246,11 +294,17 @@ def main(argv: list[str] | None = None) -> None:
         print(f"smoothing over {window} frames, imagined L1 change clip by clip (95% CI): " + ", ".join(
             "{} {:+.4f} ({:+.4f}, {:+.4f})".format(name, *cells[f"imagined smooth{window} - imagined"])
             for name, cells in table.items()))
-    if against:
-        rows = compare_video_models(args.run, against, args.clips, args.samples, args.steps)
+    if against or args.nearest:
+        rows = compare_video_models(args.run, against, args.clips, args.samples, args.steps, args.nearest)
         print(f"\nvideo models on the same clips and seeds, imagined frames decoded by {args.run}'s IDM, paired "
-              "per clip against run (95% bootstrap interval):")
-        print("| video model | PSNR dB | L1 imagined | PSNR - run | L1 - run |\n|---|---|---|---|---|")
+              "per clip against run (95% bootstrap interval)" + (
+                  f"; nearest demonstration: the training clip (of {args.nearest} starts per training episode) whose "
+                  "first frame is nearest, its recorded frames and actions; PSNR / L1 to nearest: a model's imagined "
+                  "frames and decoded actions against that clip's" if args.nearest else "") + ":")
+        extra = ["PSNR to nearest dB", "L1 to nearest"] if args.nearest else []
+        print("| video model | PSNR dB | L1 imagined | PSNR - run | L1 - run | " + "".join(f"{e} | " for e in extra))
+        print("|---|---|---|---|---|" + "---|" * len(extra))
+        sources = {"run": args.run, **against, "nearest demonstration": "recorded"}
         for name, row in rows.items():
             cells = [f"{row['psnr']:.2f}", f"{row['l1']:.4f}"]
             if name != "run":
@@ -258,7 +312,9 @@ def main(argv: list[str] | None = None) -> None:
                           f"{row['l1_diff']:+.4f} ({row['l1_lo']:+.4f}, {row['l1_hi']:+.4f})"]
             else:
                 cells += ["-", "-"]
-            print(f"| {name} ({({'run': args.run} | against)[name]}) | " + " | ".join(cells) + " |")
+            if args.nearest:
+                cells += [f"{row['psnr_nearest']:.2f}", f"{row['l1_nearest']:.4f}"] if "l1_nearest" in row else ["-", "-"]
+            print(f"| {name} ({sources[name]}) | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

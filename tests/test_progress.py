@@ -173,6 +173,14 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
     assert math.isfinite(rows["run"]["psnr"]) and math.isfinite(rows["run"]["l1"])
     assert rows["same"]["psnr"] == rows["run"]["psnr"] and rows["same"]["l1"] == rows["run"]["l1"]
     assert (rows["same"]["psnr_diff"], rows["same"]["psnr_lo"], rows["same"]["psnr_hi"]) == (0.0, 0.0, 0.0)
+    # and the recall baseline: each held-out clip's nearest training clip, among 3 starts of the one training episode
+    library = bench.training_clips(str(tmp_path / "run"), cfg, 3)
+    assert len(library) == 3 and all(library[i]["clip_key"] != library[0]["clip_key"] for i in (1, 2))
+    rows = bench.compare_video_models(str(tmp_path / "run"), {}, per_episode=2, steps=2, nearest=3)
+    recall = rows["nearest demonstration"]
+    assert recall["l1"] > 0 and math.isfinite(recall["psnr"]) and "l1_nearest" not in recall
+    assert recall["l1_diff"] == pytest.approx(recall["l1"] - rows["run"]["l1"])  # paired against run, clip by clip
+    assert math.isfinite(rows["run"]["psnr_nearest"]) and rows["run"]["l1_nearest"] > 0
 
     # bench/candidate_spread.py on the run: K candidates per clip under each sampler setting, paired per clip
     spread = load_bench("candidate_spread")
