@@ -28,11 +28,12 @@ difference over the clips with a 95% bootstrap interval. With `--nearest N` that
 each held-out clip's nearest training clip (by first frame, among N evenly spread starts per training episode),
 its recorded frames and actions standing for imagined ones; and every video model is scored against that clip too
 (the PSNR of its imagined frames and the L1 of its decoded actions against the nearest clip's), which tells a
-model that follows the new scene from one that recalls a demonstration. Nothing here trains; CPU threads are
-torch's.
+model that follows the new scene from one that recalls a demonstration. With `--split train` the video models are
+compared on the clips they trained on instead (`--clips` per training episode): a model that reads no better there
+than on held-out clips underfits. Nothing here trains; CPU threads are torch's.
 
 Run: python bench/idm_decoding_gap.py --run RUN [--idm-run rt=IDM_RUN ...] [--against state=RUN_S ...]
-     [--nearest 40] [--reimagine 0.3 ...] [--smooth 3 ...] [--clips 4 --samples 1 --steps 10]
+     [--nearest 40] [--split train] [--reimagine 0.3 ...] [--smooth 3 ...] [--clips 4 --samples 1 --steps 10]
 """
 
 from __future__ import annotations
@@ -65,12 +66,16 @@ def split(run: str, cfg, per_episode: int) -> VideoDataModule:
     return data
 
 
-def clips(run: str, cfg, per_episode: int) -> list[dict]:
-    """The run's held-out clips (fixed, evenly spread starts) with their recorded actions."""
-    data = split(run, cfg, per_episode)
-    if data.val_set is None:
-        raise SystemExit(f"{run} holds out no episodes (data.val_episodes=0): no clips to score on")
-    items = [data.val_set[i] for i in range(len(data.val_set))]
+def clips(run: str, cfg, per_episode: int, which: str = "val") -> list[dict]:
+    """The run's held-out clips (`which` "val"), or its training clips ("train"), at fixed, evenly spread starts
+    with their recorded actions."""
+    if which == "train":
+        items = list(training_clips(run, cfg, per_episode))
+    else:
+        data = split(run, cfg, per_episode)
+        if data.val_set is None:
+            raise SystemExit(f"{run} holds out no episodes (data.val_episodes=0): no clips to score on")
+        items = [data.val_set[i] for i in range(len(data.val_set))]
     if "actions" not in items[0]:
         raise SystemExit(f"the clips of {run} carry no actions: nothing to score an IDM against")
     return items
@@ -197,10 +202,11 @@ def measure(run: str, idms: dict[str, str], per_episode: int = 4, samples: int =
 
 
 def compare_video_models(run: str, against: dict[str, str], per_episode: int = 4, samples: int = 1,
-                         steps: int = 10, nearest: int = 0) -> dict[str, dict[str, float]]:
+                         steps: int = 10, nearest: int = 0, which: str = "val") -> dict[str, dict[str, float]]:
     """Video model name ("run" and each of `against`) -> mean imagined PSNR and L1 (decoded by `run`'s IDM) over
-    `run`'s held-out clips, and for each of `against` the paired per-clip differences against "run" with their
-    95% bootstrap intervals (`psnr_diff`, `psnr_lo`, `psnr_hi`, `l1_diff`, ...).
+    `run`'s held-out clips (`which` "val"; "train": its training clips, `per_episode` per training episode), and
+    for each of `against` the paired per-clip differences against "run" with their 95% bootstrap intervals
+    (`psnr_diff`, `psnr_lo`, `psnr_hi`, `l1_diff`, ...).
 
     With `nearest` > 0, each held-out clip's nearest training clip (`nearest_clips`, among `nearest` evenly spread
     starts per training episode of `run`) is a row too, "nearest demonstration": its recorded frames as the
@@ -208,9 +214,12 @@ def compare_video_models(run: str, against: dict[str, str], per_episode: int = 4
     model's row then also has `psnr_nearest` and `l1_nearest`: its imagined frames' PSNR against the nearest
     clip's frames, and its decoded actions' L1 against the nearest clip's actions. A model that recalls its
     training data rather than following the new scene is nearer the nearest clip than the real future."""
+    if nearest > 0 and which == "train":
+        raise SystemExit("--nearest on the training clips would recall each clip itself: score it on the held-out "
+                         "clips (--split val)")
     torch.manual_seed(0)
     module, cfg = load_video(run, device="cpu")
-    items = clips(run, cfg, per_episode)
+    items = clips(run, cfg, per_episode, which)
     idm, _ = load_idm(run, device="cpu")
     targets = imagined_actions(items, samples)
     neighbours = nearest_clips(items, training_clips(run, cfg, nearest)) if nearest > 0 else None
@@ -272,6 +281,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--nearest", type=int, default=0, metavar="N",
                         help="also score each held-out clip's nearest training clip (of N evenly spread starts per "
                              "training episode) as a video model that recalls its data, and every model against it")
+    parser.add_argument("--split", choices=("val", "train"), default="val",
+                        help="the clips the video models are compared on: held out (val) or trained on (train; "
+                             "--clips per training episode), which tells underfitting from a failure to generalise")
     args = parser.parse_args(argv)
     against = named_runs(args.against, "--against", {}, "a video/ stage trained on the same data")
     idms = named_runs(args.idm_run, "--idm-run", {"run": args.run}, "an idm/ stage")
@@ -294,9 +306,9 @@ def main(argv: list[str] | None = None) -> None:
         print(f"smoothing over {window} frames, imagined L1 change clip by clip (95% CI): " + ", ".join(
             "{} {:+.4f} ({:+.4f}, {:+.4f})".format(name, *cells[f"imagined smooth{window} - imagined"])
             for name, cells in table.items()))
-    if against or args.nearest:
-        rows = compare_video_models(args.run, against, args.clips, args.samples, args.steps, args.nearest)
-        print(f"\nvideo models on the same clips and seeds, imagined frames decoded by {args.run}'s IDM, paired "
+    if against or args.nearest or args.split == "train":
+        rows = compare_video_models(args.run, against, args.clips, args.samples, args.steps, args.nearest, args.split)
+        print(f"\nvideo models on the same {'training' if args.split == 'train' else 'held-out'} clips and seeds, imagined frames decoded by {args.run}'s IDM, paired "
               "per clip against run (95% bootstrap interval)" + (
                   f"; nearest demonstration: the training clip (of {args.nearest} starts per training episode) whose "
                   "first frame is nearest, its recorded frames and actions; PSNR / L1 to nearest: a model's imagined "

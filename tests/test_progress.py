@@ -177,10 +177,17 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
     library = bench.training_clips(str(tmp_path / "run"), cfg, 3)
     assert len(library) == 3 and all(library[i]["clip_key"] != library[0]["clip_key"] for i in (1, 2))
     rows = bench.compare_video_models(str(tmp_path / "run"), {}, per_episode=2, steps=2, nearest=3)
-    recall = rows["nearest demonstration"]
+    rows_val_l1, recall = rows["run"]["l1"], rows["nearest demonstration"]
     assert recall["l1"] > 0 and math.isfinite(recall["psnr"]) and "l1_nearest" not in recall
     assert recall["l1_diff"] == pytest.approx(recall["l1"] - rows["run"]["l1"])  # paired against run, clip by clip
     assert math.isfinite(rows["run"]["psnr_nearest"]) and rows["run"]["l1_nearest"] > 0
+    # and on the clips it trained on: 2 starts of the one training episode
+    rows = bench.compare_video_models(str(tmp_path / "run"), {"same": str(tmp_path / "run")}, per_episode=2, steps=2,
+                                      which="train")
+    assert math.isfinite(rows["run"]["l1"]) and rows["same"]["l1_diff"] == 0.0
+    assert rows["run"]["l1"] != rows_val_l1  # other clips than the held-out ones
+    with pytest.raises(SystemExit, match="recall each clip itself"):
+        bench.compare_video_models(str(tmp_path / "run"), {}, per_episode=2, steps=2, nearest=3, which="train")
 
     # bench/candidate_spread.py on the run: K candidates per clip under each sampler setting, paired per clip
     spread = load_bench("candidate_spread")
