@@ -125,7 +125,7 @@ def test_the_random_pick_is_seeded_and_uses_every_index():
     assert reranker.fork().rank(candidates).best == picks[0]
 
 
-def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(compose_config, tmp_path):
+def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(compose_config, tmp_path, capsys):
     from conftest import LATENT, TINY_DATA, load_bench
 
     # the experiment has no pre-training mixture and chooses latent_dit itself
@@ -188,6 +188,12 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
     assert rows["run"]["l1"] != rows_val_l1  # other clips than the held-out ones
     with pytest.raises(SystemExit, match="recall each clip itself"):
         bench.compare_video_models(str(tmp_path / "run"), {}, per_episode=2, steps=2, nearest=3, which="train")
+    capsys.readouterr()
+    bench.main(["--run", str(tmp_path / "run"), "--clips", "2", "--steps", "2", "--nearest", "3"])
+    printed = capsys.readouterr().out.splitlines()
+    recall_line = next(line for line in printed if line.startswith("| nearest demonstration (recorded) |"))
+    assert recall_line.count("|") == 8 and recall_line.endswith("| - | - |")  # no nearest-clip scores of its own
+    assert next(line for line in printed if line.startswith("| video model |")).count("|") == 8
 
     # bench/candidate_spread.py on the run: K candidates per clip under each sampler setting, paired per clip
     spread = load_bench("candidate_spread")
