@@ -19,6 +19,10 @@ from vidar.paths import config_dir
 from vidar.training.distributed import build_strategy
 
 TESTS = Path(__file__).resolve().parent
+# A hang guard for a command that starts two processes, not a speed check: two ranks share 2 cores with the other
+# pytest-xdist worker, and the FSDP run with the simulator evaluation took 137 s a command on average beside a training
+# job, but a slow host passed 300 s.
+TWO_PROCESSES_S = 600
 
 
 class RankWeights(L.Callback):
@@ -49,7 +53,7 @@ def test_two_process_ddp_on_cpu_trains_through_the_cli_and_the_ranks_agree(run_c
         "train", *TINY, "target=video", "stage=[finetune]", "trainer=ddp", "trainer.accelerator=cpu",
         "trainer.devices=2", "trainer.precision=32-true", "trainer.strategy.process_group_backend=gloo",
         "+callbacks.rank_weights._target_=test_distributed.RankWeights", f"+callbacks.rank_weights.folder={digests}",
-        f"hydra.run.dir={tmp_path / 'run'}", timeout=180,
+        f"hydra.run.dir={tmp_path / 'run'}", timeout=TWO_PROCESSES_S,
         env={"PYTHONPATH": os.pathsep.join(filter(None, [str(TESTS), os.environ.get("PYTHONPATH")]))},
     )
     assert result.returncode == 0, result.stderr[-3000:]
@@ -121,7 +125,7 @@ def test_two_job_multirun_through_the_local_submitit_launcher(run_cli, tmp_path)
     from conftest import TINY
 
     result = run_cli("train", "-m", *TINY, "hydra/launcher=local", "target=video", "stage=[finetune]",
-                     "video.timestep_shift=1.0,3.0", f"hydra.sweep.dir={tmp_path}", timeout=240)
+                     "video.timestep_shift=1.0,3.0", f"hydra.sweep.dir={tmp_path}", timeout=TWO_PROCESSES_S)
     assert result.returncode == 0, result.stderr[-3000:]
     for job, shift in (("0", "1.0"), ("1", "3.0")):
         assert json.loads((tmp_path / job / "video/finetune/stage.json").read_text())["global_step"] == 2
@@ -162,13 +166,13 @@ def test_fsdp_with_validation_samples_and_the_sim_evaluation_finishes_with_the_s
              "callbacks.aloha_eval.camera_height=24", "callbacks.aloha_eval.camera_width=32",
              "callbacks.aloha_eval.policy_factory.policy.candidates=2", "callbacks.aloha_eval.policy_factory.policy.steps=1",
              "trainer.val_check_interval=2"]  # both video stages: the second starts from a fresh, unsharded model
-    idm = run_cli("train", *TINY, *small, *CPU_FSDP, "target=idm", f"hydra.run.dir={tmp_path / 'idm'}", timeout=300,
-                  env=TESTS_ON_PATH)
+    idm = run_cli("train", *TINY, *small, *CPU_FSDP, "target=idm", f"hydra.run.dir={tmp_path / 'idm'}",
+                  timeout=TWO_PROCESSES_S, env=TESTS_ON_PATH)
     assert idm.returncode == 0, idm.stderr[-3000:]
     assert "ReplayPolicy on transfer_cube/clean" in idm.stdout and (tmp_path / "idm/idm/metrics.json").is_file()
     for run in ("a", "b"):
         video = run_cli("train", *TINY, *small, *CPU_FSDP, "target=video", f"callbacks.aloha_eval.idm_run={tmp_path / 'idm'}",
-                        f"hydra.run.dir={tmp_path / run}", timeout=300, env=TESTS_ON_PATH)
+                        f"hydra.run.dir={tmp_path / run}", timeout=TWO_PROCESSES_S, env=TESTS_ON_PATH)
         assert video.returncode == 0, video.stderr[-3000:]
         assert "VidarPolicy on transfer_cube/clean" in video.stdout
     samples = [sorted((tmp_path / run / "video/finetune/samples").glob("*.png")) for run in ("a", "b")]
@@ -182,7 +186,7 @@ def test_a_stage_resumes_from_an_fsdp_sharded_checkpoint_folder(run_cli, tmp_pat
 
     args = [*TINY, *CPU_FSDP, "target=video", "stage=[finetune]", "trainer.strategy.state_dict_type=sharded",
             "callbacks.checkpoint.every_n_train_steps=1", "trainer.limit_val_batches=0", f"hydra.run.dir={tmp_path}"]
-    first = run_cli("train", *args, timeout=300, env=TESTS_ON_PATH)
+    first = run_cli("train", *args, timeout=TWO_PROCESSES_S, env=TESTS_ON_PATH)
     assert first.returncode == 0, first.stderr[-3000:]
     stage = tmp_path / "video/finetune"
     assert (stage / "checkpoints/last.ckpt").is_dir() and (stage / "checkpoints/last.ckpt/meta.pt").is_file()
@@ -196,7 +200,7 @@ def test_a_stage_resumes_from_an_fsdp_sharded_checkpoint_folder(run_cli, tmp_pat
     loaded = module.state_dict()
     assert all(torch.equal(loaded[k], v) for k, v in saved.items()) and set(saved) <= set(loaded)
     (stage / "stage.json").unlink()
-    resumed = run_cli("train", *args, "trainer.max_steps=4", timeout=300, env=TESTS_ON_PATH)
+    resumed = run_cli("train", *args, "trainer.max_steps=4", timeout=TWO_PROCESSES_S, env=TESTS_ON_PATH)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     summary = json.loads((stage / "stage.json").read_text())
     assert summary["resumed_from_step"] == 2 and summary["global_step"] == 4
