@@ -14,7 +14,7 @@ params:
   concat_first_frame: true
   prediction: x
 optim:
-  lr: 5.0e-4                 # 1e-3 (or 1e-3 at batch 8): decoded actions no closer on held-out clips at 1,250 steps (docs/results/policy.md)
+  lr: 5.0e-4                 # 1e-3, at batch 4 or 8, for 5,000 training clips: decoded actions no closer on held-out clips (docs/results/policy.md)
   warmup_steps: 20
   weight_decay: 0.0
 autoencoder:                 # the autoencoder stage (when pretrained is null)
