@@ -195,6 +195,37 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
     assert recall_line.count("|") == 8 and recall_line.endswith("| - | - |")  # no nearest-clip scores of its own
     assert next(line for line in printed if line.startswith("| video model |")).count("|") == 8
 
+    # bench/video_batch_speed.py on the run: a copy of its video model per batch size, trained on cached latents
+    from vidar.runs import load_video
+    from vidar.video.cache import EncodingCache
+
+    speed = load_bench("video_batch_speed")
+    module, _ = load_video(tmp_path / "run", device="cpu")
+    items = list(bench.training_clips(str(tmp_path / "run"), cfg, speed.CLIPS_PER_EPISODE))
+    cache = EncodingCache(tmp_path / "speed_cache", "speed")
+    speed.warm_cache(module, items, cache, 2)
+    trainee = speed.Trainee(module, items, 2, cache)
+
+    def no_encoder(video):
+        raise AssertionError("a timed step ran the frozen autoencoder: its latents should come from the cache")
+
+    trainee.module.backbone.encode = no_encoder
+    before = {k: v.clone() for k, v in module.state_dict().items()}
+    assert math.isfinite(trainee.step()) and trainee.clips_seen == 2
+    trained = trainee.module.state_dict()
+    assert any(not torch.equal(trained[k], v) for k, v in before.items())  # the copy took an optimizer step
+    assert all(torch.equal(module.state_dict()[k], v) for k, v in before.items())  # the run's own model did not
+    rows = speed.measure(str(tmp_path / "run"), [1, 2], steps=1, rounds=2)
+    assert [r["batch"] for r in rows] == [1, 2] and rows[0]["step_ratio"] == 1.0 and len(rows[1]["rounds"]) == 2
+    assert rows[1]["clips_per_s"] == pytest.approx(2 / rows[1]["s_per_step"])
+    assert rows[1]["clips_ratio"] == pytest.approx(2 / rows[1]["step_ratio"])
+    with pytest.raises(SystemExit, match="fewer than the batch of 5"):
+        speed.measure(str(tmp_path / "run"), [5], steps=1, rounds=1)
+    capsys.readouterr()
+    speed.main(["--run", str(tmp_path / "run"), "--batches", "1,2", "--steps", "1", "--rounds", "1"])
+    printed = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ")]
+    assert printed[0].startswith("| batch |") and [line.split("|")[1].strip() for line in printed[1:]] == ["1", "2"]
+
     # bench/candidate_spread.py on the run: K candidates per clip under each sampler setting, paired per clip
     spread = load_bench("candidate_spread")
     settings = [("euler", "euler", 0.0), ("again", "euler", 0.0), ("eta1", "euler", 1.0)]
