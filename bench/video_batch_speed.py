@@ -111,14 +111,25 @@ def measure(run: str, batches: list[int], steps: int = 10, rounds: int = 3) -> l
     return rows
 
 
+def batch_sizes(text: str) -> list[int]:
+    """--batches: comma-separated positive integers."""
+    try:
+        sizes = [int(b) for b in text.split(",") if b.strip()]
+    except ValueError:
+        sizes = []
+    if not sizes or min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive batch sizes such as 4,8; got '{text}'")
+    return sizes
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--run", required=True, help="a run with a trained video model and its data")
-    parser.add_argument("--batches", default="4,8", help="comma-separated training batch sizes")
+    parser.add_argument("--batches", type=batch_sizes, default="4,8", help="comma-separated training batch sizes")
     parser.add_argument("--steps", type=int, default=10, help="timed steps per batch size and round")
     parser.add_argument("--rounds", type=int, default=3)
     args = parser.parse_args(argv)
-    batches = [int(b) for b in args.batches.split(",") if b.strip()]
+    batches = args.batches
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {args.run}'s video model, "
           f"{args.rounds} rounds of {args.steps} steps per batch size")
     rows = measure(args.run, batches, args.steps, args.rounds)
