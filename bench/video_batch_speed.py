@@ -17,10 +17,12 @@ from __future__ import annotations
 import argparse
 import copy
 import itertools
+import re
 import statistics
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import torch
@@ -52,12 +54,12 @@ class Trainee:
 
     def step(self) -> float:
         batch = next(self.batches)
-        m = self.module
-        loss = m.flow_loss(batch["video"], m.drop_text(batch["prompt"]), clip_keys=batch["clip_key"],
-                           states=m.first_states(batch))
+        with warnings.catch_warnings():  # the stage's own step; outside a Trainer its self.log() only warns
+            warnings.filterwarnings("ignore", message=re.escape("You are trying to `self.log()`"))
+            loss = self.module.training_step(batch, 0)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(m.parameters(), 1.0)
+        torch.nn.utils.clip_grad_norm_(self.module.parameters(), 1.0)
         self.optimizer.step()
         self.scheduler.step()
         self.clips_seen += batch["video"].shape[0]
@@ -129,12 +131,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=int, default=10, help="timed steps per batch size and round")
     parser.add_argument("--rounds", type=int, default=3)
     args = parser.parse_args(argv)
-    batches = args.batches
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {args.run}'s video model, "
           f"{args.rounds} rounds of {args.steps} steps per batch size")
-    rows = measure(args.run, batches, args.steps, args.rounds)
-    print(f"| batch | s a step (median of {args.rounds}) | clips a second | step time / batch {batches[0]}'s "
-          f"| clips a second / batch {batches[0]}'s | rounds (s a step) |")
+    rows = measure(args.run, args.batches, args.steps, args.rounds)
+    print(f"| batch | s a step (median of {args.rounds}) | clips a second | step time / batch {args.batches[0]}'s "
+          f"| clips a second / batch {args.batches[0]}'s | rounds (s a step) |")
     print("|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['batch']} | {r['s_per_step']:.3f} | {r['clips_per_s']:.2f} | {r['step_ratio']:.2f} "
