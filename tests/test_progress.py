@@ -224,7 +224,19 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
     capsys.readouterr()
     speed.main(["--run", str(tmp_path / "run"), "--batches", "1,2", "--steps", "1", "--rounds", "1"])
     printed = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ")]
-    assert printed[0].startswith("| batch |") and [line.split("|")[1].strip() for line in printed[1:]] == ["1", "2"]
+    assert printed[0].startswith("| model |") and [line.split("|")[3].strip() for line in printed[1:]] == ["1", "2"]
+    # another size: the run's config with other backbone.params, freshly initialised, timed beside the run's
+    sized = speed.sized_model(str(tmp_path / "run"), cfg, {"dim": 32, "heads": 2})
+    assert sized.backbone.dit.dim == 32 and speed.trainable_millions(sized) < speed.trainable_millions(module)
+    assert not any(torch.equal(sized.state_dict()[k], v) for k, v in before.items()
+                   if "dit.blocks" in k and sized.state_dict()[k].shape == v.shape)  # not the run's weights
+    codec = module.backbone.codec.state_dict()  # the run's frozen autoencoder
+    assert all(torch.equal(v, codec[k]) for k, v in sized.backbone.codec.state_dict().items())
+    rows = speed.measure(str(tmp_path / "run"), [2], steps=1, rounds=1, sizes={"d32": {"dim": 32, "heads": 2}})
+    assert [(r["size"], r["batch"]) for r in rows] == [("run", 2), ("d32", 2)] and rows[0]["step_ratio"] == 1.0
+    assert rows[1]["params_m"] < rows[0]["params_m"]
+    with pytest.raises(SystemExit, match=r"has no params \['width'\]; its params are"):
+        speed.sized_model(str(tmp_path / "run"), cfg, {"width": 4})
 
     # bench/candidate_spread.py on the run: K candidates per clip under each sampler setting, paired per clip
     spread = load_bench("candidate_spread")

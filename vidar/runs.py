@@ -104,22 +104,28 @@ def load_video(run: str | Path, stage: str | None = None, device: str | torch.de
     run = Path(str(run)).expanduser()
     cfg = read_config(run, "run", pretrained)
     weights = video_stage_weights(run, cfg, stage)
+    module = video_model(run, cfg)
+    load_into(module, weights, cfg.backbone)
+    module.to(resolve_device(device))
+    if dtype is not None:
+        module.to(dtype)
+    return module.eval(), cfg
+
+
+def video_model(run: str | Path, cfg: DictConfig) -> VideoDiffusionModule:
+    """The video model a run's config describes, freshly initialised (its frozen parts, e.g. a latent backbone's
+    autoencoder, loaded as the backbone builds them); `load_video` loads a stage's weights into it."""
     # only the keys the module needs: a run saved before vidar had other train keys (e.g. `bc`) still loads, and
     # one saved before `video.state_conditioning` trained without it
     video = typed(VideoSettings, {"state_conditioning": False, **as_mapping(cfg.video)}, "video")
     optim = typed(Optim, as_mapping(cfg.backbone.get("optim")), "backbone.optim")
     backbone = builders.build_backbone(cfg.backbone)
     state = None
-    if video.state_conditioning:  # its statistics are buffers of the weights loaded below
+    if video.state_conditioning:  # its statistics are buffers of the weights load_video loads
         from vidar.video.state import StateEncoder, text_token_dim
 
         state = StateEncoder(run_embodiment(run, cfg).state_dim, text_token_dim(backbone))
-    module = video_module(video, optim, cfg.data.fps, backbone, state_encoder=state)
-    load_into(module, weights, cfg.backbone)
-    module.to(resolve_device(device))
-    if dtype is not None:
-        module.to(dtype)
-    return module.eval(), cfg
+    return video_module(video, optim, cfg.data.fps, backbone, state_encoder=state)
 
 
 def load_idm(run: str | Path, device: str | torch.device | None = "auto") -> tuple[InverseDynamics, DictConfig]:
