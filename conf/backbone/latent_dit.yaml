@@ -8,7 +8,8 @@ params:
   dim: 192
   depth: 4
   heads: 6
-  patch_size: [1, 2, 2]      # on 18x16 latents of 72x64 frames: 9x8 tokens a frame
+  patch_size: [1, 2, 2]      # on 18x16 latents of 72x64 frames: 9x8 tokens a frame; [2, 2, 2] (two frames a token):
+                             # 0.52x the step time, and in equal minutes the decoded actions 19% closer (docs/results/policy.md)
   text_dim: 64
   text_layers: 2
   concat_first_frame: true
