@@ -9,7 +9,8 @@ params:
   depth: 4
   heads: 6
   patch_size: [1, 2, 2]      # on 18x16 latents of 72x64 frames: 9x8 tokens a frame; [2, 2, 2] (two frames a token):
-                             # 0.52x the step time, and in equal minutes the decoded actions 19% closer (docs/results/policy.md)
+                             # 0.52x the step time; in the minutes of 1,250 steps the decoded actions 19% closer, in those of
+                             # 3,000 steps K = 1 11/40 against 6/40 (docs/results/policy.md)
   text_dim: 64
   text_layers: 2
   concat_first_frame: true
