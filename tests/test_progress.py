@@ -228,8 +228,9 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
     # another size: the run's config with other backbone.params, freshly initialised, timed beside the run's
     sized = speed.sized_model(str(tmp_path / "run"), cfg, {"dim": 32, "heads": 2})
     assert sized.backbone.dit.dim == 32 and speed.trainable_millions(sized) < speed.trainable_millions(module)
-    assert not any(torch.equal(sized.state_dict()[k], v) for k, v in before.items()
-                   if "dit.blocks" in k and sized.state_dict()[k].shape == v.shape)  # not the run's weights
+    fresh = speed.sized_model(str(tmp_path / "run"), cfg, {"depth": 1}).state_dict()  # the run's own size, not its weights
+    blocks = [k for k in before if "dit.blocks" in k and k.endswith(".weight") and before[k].dim() == 2]
+    assert blocks and all(fresh[k].shape == before[k].shape and not torch.equal(fresh[k], before[k]) for k in blocks)
     codec = module.backbone.codec.state_dict()  # the run's frozen autoencoder
     assert all(torch.equal(v, codec[k]) for k, v in sized.backbone.codec.state_dict().items())
     rows = speed.measure(str(tmp_path / "run"), [2], steps=1, rounds=1, sizes={"d32": {"dim": 32, "heads": 2}})
