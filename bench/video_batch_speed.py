@@ -95,7 +95,7 @@ def warm_cache(module, items: list[dict], cache: EncodingCache, chunk: int) -> N
 def sized_model(run: str, cfg, params: dict[str, object]):
     """The run's video model with `params` replacing its `backbone.params`, freshly initialised."""
     unknown = sorted(set(params) - set(cfg.backbone.get("params") or {}))
-    if unknown:
+    if unknown:  # the run's config is a struct: only its own keys can be replaced
         raise SystemExit(f"--size: backbone={cfg.backbone.name} has no params {unknown}; its params are "
                          f"{sorted(cfg.backbone.get('params') or {})}")
     sized = OmegaConf.merge(cfg, {"backbone": {"params": params}})
@@ -103,7 +103,7 @@ def sized_model(run: str, cfg, params: dict[str, object]):
 
 
 def trainable_millions(module) -> float:
-    return sum(p.numel() for p in module.parameters() if p.requires_grad) / 1e6
+    return sum(p.numel() for p in module.backbone.trainable_parameters()) / 1e6
 
 
 def measure(run: str, batches: list[int], steps: int = 10, rounds: int = 3,
