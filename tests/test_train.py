@@ -66,6 +66,49 @@ def test_a_finished_stage_rerun_with_other_max_steps_is_refused_and_trains_on_on
     assert run(4)["video"][0]["skipped"]
 
 
+def test_a_stage_with_a_time_budget_stops_at_it_and_says_so(compose_config, tmp_path):
+    budget = ["target=video", "stage=[finetune]", "trainer.max_steps=-1", "stage.finetune.max_steps=500"]
+    cfg = compose_config(*budget, "stage.finetune.max_minutes=0.01")  # 0.6 s: a few steps of the tiny model
+    summary = train(cfg, tmp_path)
+    stage = json.loads((tmp_path / "video/finetune/stage.json").read_text())
+    assert 0 < summary["video"][0]["global_step"] == stage["global_step"] < 500
+    assert stage["stopped_by_time"] and stage["max_minutes"] == pytest.approx(0.01)
+    assert 0.01 <= stage["train_minutes"] < 1.0
+    assert (tmp_path / "video/finetune/weights.safetensors").exists()
+    # a finished stage rerun under another budget is refused, not skipped
+    with pytest.raises(ConfigError, match="finished under max_minutes 0.01 .* max_minutes is now 0.5: set it back"):
+        train(compose_config(*budget, "stage.finetune.max_minutes=0.5"), tmp_path)
+    assert train(cfg, tmp_path)["video"][0]["skipped"]
+
+
+def test_a_resumed_stage_counts_the_minutes_its_checkpoint_holds(compose_config, tmp_path):
+    def run(steps):
+        train(compose_config("target=video", "stage=[finetune]", "callbacks.checkpoint.every_n_train_steps=1",
+                             "trainer.max_steps=-1", f"stage.finetune.max_steps={steps}",
+                             "stage.finetune.max_minutes=30"), tmp_path)
+        return json.loads((tmp_path / "video/finetune/stage.json").read_text())
+
+    first = run(2)
+    assert not first["stopped_by_time"] and first["global_step"] == 2 and first["train_minutes"] > 0
+    (tmp_path / "video/finetune/weights.safetensors").unlink()  # train on from the step-2 checkpoint
+    resumed = run(4)
+    assert (resumed["resumed_from_step"], resumed["global_step"]) == (2, 4)
+    # the checkpoint was saved before the first run's closing validation: its minutes are at most the first run's
+    assert resumed["train_minutes"] > 0.5 * first["train_minutes"]
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["stage.finetune.max_minutes=0"], "stage.finetune.max_minutes must be a positive number of minutes or null"),
+    (["stage.finetune.max_minutes=soon"], "stage.finetune.max_minutes must be a float or null"),
+    (["stage.finetune.max_minutes=5", "+trainer.max_time=00:00:10:00"], "trainer.max_time=.* and a stage's "
+                                                                       "max_minutes=5.0 both set a time budget"),
+])
+def test_a_bad_time_budget_is_refused_by_name(compose_config, tmp_path, overrides, message):
+    with pytest.raises(ConfigError, match=message):
+        train(compose_config("target=video", "stage=[finetune]", *overrides), tmp_path)
+    assert not (tmp_path / "video/finetune/weights.safetensors").exists()
+
+
 def test_an_interrupted_stage_whose_checkpoint_is_past_max_steps_is_refused(compose_config, tmp_path):
     run = finetune_for(compose_config, tmp_path)
     run(3)

@@ -2,6 +2,7 @@
 finetune:
   data: target
   max_steps: 200     # paper: 12,000 (Wan2.2) / 2,000 (HunyuanVideo)
+  max_minutes: null  # a wall-clock budget: the stage stops at max_steps or after these minutes of training, whichever comes first
   lr: null
   warmup_steps: null
   lr_decay: constant   # after the warm-up: constant (the paper's) | cosine (to 0 at max_steps)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+from datetime import timedelta
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from functools import cached_property
@@ -21,6 +22,7 @@ from typing import Any, Protocol
 
 import lightning as L
 import torch
+from lightning.pytorch.callbacks import Timer
 from hydra.utils import instantiate
 from omegaconf import DictConfig
 
@@ -145,16 +147,24 @@ def stage_steps(runner: DictConfig, max_steps: int) -> int:
 
 
 def build_trainer(
-    runner: DictConfig, stage_dir: Path, max_steps: int, ema_decay: float | None = None, model: Any = None
+    runner: DictConfig, stage_dir: Path, max_steps: int, ema_decay: float | None = None, model: Any = None,
+    max_minutes: float | None = None,
 ) -> L.Trainer:
     """A Lightning Trainer for one stage: logs, checkpoints and samples under `stage_dir`.
 
     `runner` holds the Lightning nodes `trainer`, `callbacks` and `logger` (`TrainSettings.runner`, or a
     composed config). A `trainer.strategy` node (trainer=ddp|fsdp|deepspeed) is built by `vidar.training.distributed`;
-    `model` is what FSDP wraps block by block (the backbone or the IDM).
+    `model` is what FSDP wraps block by block (the backbone or the IDM). `max_minutes` is the stage's wall-clock
+    budget, Lightning's `max_time`: its Timer stops training at whichever of it and `max_steps` comes first, and
+    its elapsed time travels in the checkpoint, so a resumed stage counts the minutes already trained.
     """
     node = plain(runner.trainer)
     overrides: dict[str, Any] = {"default_root_dir": str(stage_dir), "max_steps": stage_steps(runner, max_steps)}
+    if max_minutes is not None:
+        if node.get("max_time") is not None:
+            raise ConfigError(f"trainer.max_time={node['max_time']!r} and a stage's max_minutes={max_minutes} both "
+                              "set a time budget; keep one (trainer.max_time=null, or the stage's max_minutes=null)")
+        overrides["max_time"] = timedelta(minutes=max_minutes)
     callbacks = build_callbacks(runner, stage_dir / "checkpoints", ema_decay)
     if isinstance(node.get("strategy"), dict):
         wait_s = sum(float(getattr(callback, "wait_budget_s", 0.0)) for callback in callbacks)
@@ -221,24 +231,41 @@ class FrameStage(ABC):
         return build_trainer(self.run.runner, folder, self.settings.max_steps, model=self.model)
 
 
+def time_budget(trainer: L.Trainer) -> dict[str, Any]:
+    """For stage.json, where the stage had a wall-clock budget (`max_minutes`): the budget, the minutes it
+    trained (a resumed stage's include those its checkpoint held) and whether the budget, not `max_steps`,
+    ended it."""
+    timer = next((c for c in trainer.callbacks if isinstance(c, Timer)), None)
+    remaining = timer.time_remaining() if timer is not None else None
+    if remaining is None:
+        return {}
+    elapsed = timer.time_elapsed()
+    return {"max_minutes": round((elapsed + remaining) / 60, 6), "train_minutes": round(elapsed / 60, 3),
+            "stopped_by_time": trainer.global_step < trainer.max_steps}
+
+
 def validated_at_end(trainer: L.Trainer) -> bool:
     """Whether the periodic validation already ran at the stage's last step."""
     interval = trainer.val_check_interval
     return isinstance(interval, int) and trainer.global_step % interval == 0
 
 
-def finished_steps(folder: Path) -> int | None:
-    """The max_steps a finished stage trained under (its stage.json), None where the file does not say."""
+def finished_budget(folder: Path) -> tuple[int | None, float | None]:
+    """The max_steps and max_minutes a finished stage trained under (its stage.json); None where it does not say."""
     try:
-        return int(json.loads((folder / STAGE_SUMMARY).read_text())["max_steps"])
+        summary = json.loads((folder / STAGE_SUMMARY).read_text())
+        steps = int(summary["max_steps"])
     except (OSError, ValueError, KeyError, TypeError):
-        return None
+        return None, None
+    minutes = summary.get("max_minutes")
+    return steps, float(minutes) if isinstance(minutes, (int, float)) else None
 
 
-def check_finished_steps(name: str, folder: Path, steps: int) -> None:
-    """A ConfigError where a finished stage's weights were trained under another max_steps than `steps`: the
-    rerun would skip the stage and go on with a model of another length than configured."""
-    finished = finished_steps(folder)
+def check_finished_steps(name: str, folder: Path, steps: int, minutes: float | None = None) -> None:
+    """A ConfigError where a finished stage's weights were trained under another max_steps than `steps` (or
+    another max_minutes than `minutes`): the rerun would skip the stage and go on with a model of another length
+    than configured."""
+    finished, finished_minutes = finished_budget(folder)
     if finished is not None and finished != steps:
         raise ConfigError(
             f"stage {name} finished under max_steps {finished} ({folder / WEIGHTS}), but its max_steps is now "
@@ -247,6 +274,17 @@ def check_finished_steps(name: str, folder: Path, steps: int) -> None:
             f"of {folder} and rerun: it resumes from {LAST} (the stages after it in the run were trained from the old "
             "weights: move theirs out too to train them again)"
         )
+    if finished is not None and not _same_minutes(finished_minutes, minutes):
+        raise ConfigError(
+            f"stage {name} finished under max_minutes {finished_minutes} ({folder / WEIGHTS}), but its max_minutes "
+            f"is now {minutes}: set it back to {finished_minutes} to use these weights, or start a new run folder "
+            f"(another hydra.run.dir); to train this stage on instead, move {WEIGHTS} out of {folder} and rerun: it "
+            f"resumes from {LAST}, counting the minutes that checkpoint holds"
+        )
+
+
+def _same_minutes(a: float | None, b: float | None) -> bool:
+    return (a is None and b is None) or (a is not None and b is not None and abs(a - b) < 1e-6)
 
 
 def check_resume_step(name: str, folder: Path, steps: int, resume_step: int | None) -> None:
@@ -269,7 +307,7 @@ def run_stage(stage: Stage, folder: Path) -> StageResult:
     folder.mkdir(parents=True, exist_ok=True)
     weights = folder / WEIGHTS
     if weights.exists():
-        check_finished_steps(name, folder, stage.max_steps)
+        check_finished_steps(name, folder, stage.max_steps, getattr(stage, "max_minutes", None))
         log.info("stage %s is finished (%s): loading its weights", name, weights)
         load_weights(module, weights, identity)
         return StageResult(name, folder, weights, None, -1, skipped=True)
@@ -297,7 +335,7 @@ def run_stage(stage: Stage, folder: Path) -> StageResult:
     if trainer.is_global_zero:  # one writer under DDP; the other ranks wait until the weights exist
         save_weights(module, weights, identity, state)
         summary = {"stage": name, "global_step": trainer.global_step, "max_steps": trainer.max_steps,
-                   "resumed_from_step": resume_step,
+                   "resumed_from_step": resume_step, **time_budget(trainer),
                    "metrics": {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}}
         write_json(folder / STAGE_SUMMARY, summary)
     trainer.strategy.barrier("vidar-stage-saved")

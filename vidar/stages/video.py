@@ -110,9 +110,14 @@ class VideoTraining:
     def max_steps(self) -> int:
         return stage_steps(self.run.runner, self.stage.max_steps)
 
+    @property
+    def max_minutes(self) -> float | None:
+        """The stage's wall-clock budget (`stage.<name>.max_minutes`), None for none."""
+        return self.stage.max_minutes
+
     def trainer(self, folder: Path) -> L.Trainer:
         return build_trainer(self.run.runner, folder, self.stage.max_steps, self.run.video.ema_decay,
-                             model=self.backbone)
+                             model=self.backbone, max_minutes=self.max_minutes)
 
 
 def train_video(run: TrainSettings, run_dir: Path) -> list[StageResult]:

@@ -74,6 +74,9 @@ class VideoStage:
     name: str
     data: str = field(metadata={"choices": STAGE_DATA})
     max_steps: int
+    max_minutes: float | None
+    """A wall-clock budget for the stage's training (resumed runs count the minutes their checkpoint holds): it
+    stops at whichever of `max_steps` and `max_minutes` comes first."""
     lr: float | None
     warmup_steps: int | None
     lr_decay: str = field(metadata={"choices": SCHEDULES})
@@ -177,6 +180,10 @@ class TrainSettings:
             raise ConfigError("target=progress trains the progress reranker's model; choose it: reranker=progress")
         stages = tuple(typed(VideoStage, {"name": name, **as_mapping(node)}, f"stage.{name}")
                        for name, node in (as_mapping(cfg.get("stage"))).items())
+        for stage in stages:
+            if stage.max_minutes is not None and not stage.max_minutes > 0:
+                raise ConfigError(f"stage.{stage.name}.max_minutes must be a positive number of minutes or null (no "
+                                  f"time budget), got {stage.max_minutes}")
         return cls(
             target=target,
             seed=typed_seed(cfg.get("seed")),
