@@ -66,11 +66,13 @@ def test_a_finished_stage_rerun_with_other_max_steps_is_refused_and_trains_on_on
     assert run(4)["video"][0]["skipped"]
 
 
-def test_a_stage_with_a_time_budget_stops_at_it_and_says_so(compose_config, tmp_path):
+def test_a_stage_with_a_time_budget_stops_at_it_and_says_so(compose_config, tmp_path, caplog):
     budget = ["target=video", "stage=[finetune]", "trainer.max_steps=-1", "stage.finetune.max_steps=500"]
     cfg = compose_config(*budget, "stage.finetune.max_minutes=0.01")  # 0.6 s: a few steps of the tiny model
-    summary = train(cfg, tmp_path)
+    with caplog.at_level("INFO", logger="vidar.stages"):
+        summary = train(cfg, tmp_path)
     stage = json.loads((tmp_path / "video/finetune/stage.json").read_text())
+    assert f"time budget (max_minutes 0.01) ended it at step {stage['global_step']} of max_steps 500" in caplog.text
     assert 0 < summary["video"][0]["global_step"] == stage["global_step"] < 500
     assert stage["stopped_by_time"] and stage["max_minutes"] == pytest.approx(0.01)
     assert 0.01 <= stage["train_minutes"] < 1.0

@@ -331,11 +331,15 @@ def run_stage(stage: Stage, folder: Path) -> StageResult:
                         type(trainer.strategy).__name__)
         else:
             trainer.validate(module, datamodule=datamodule, verbose=False)
+    budget = time_budget(trainer)
+    if budget.get("stopped_by_time"):
+        log.info("stage %s: its time budget (max_minutes %g) ended it at step %d of max_steps %d", name,
+                 budget["max_minutes"], trainer.global_step, trainer.max_steps)
     state = full_state_dict(trainer)  # FSDP: every rank takes part in gathering the full weights
     if trainer.is_global_zero:  # one writer under DDP; the other ranks wait until the weights exist
         save_weights(module, weights, identity, state)
         summary = {"stage": name, "global_step": trainer.global_step, "max_steps": trainer.max_steps,
-                   "resumed_from_step": resume_step, **time_budget(trainer),
+                   "resumed_from_step": resume_step, **budget,
                    "metrics": {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}}
         write_json(folder / STAGE_SUMMARY, summary)
     trainer.strategy.barrier("vidar-stage-saved")
