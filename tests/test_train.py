@@ -81,6 +81,9 @@ def test_a_stage_with_a_time_budget_stops_at_it_and_says_so(compose_config, tmp_
     with pytest.raises(ConfigError, match="finished under max_minutes 0.01 .* max_minutes is now 0.5: set it back"):
         train(compose_config(*budget, "stage.finetune.max_minutes=0.5"), tmp_path)
     assert train(cfg, tmp_path)["video"][0]["skipped"]
+    with pytest.raises(ConfigError, match="finished under max_minutes 0.01 .* max_minutes is now null: set it back to "
+                                          "0.01"):
+        train(compose_config(*budget), tmp_path)
 
 
 def test_a_resumed_stage_counts_the_minutes_its_checkpoint_holds(compose_config, tmp_path):

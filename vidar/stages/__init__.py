@@ -275,9 +275,10 @@ def check_finished_steps(name: str, folder: Path, steps: int, minutes: float | N
             "weights: move theirs out too to train them again)"
         )
     if finished is not None and not _same_minutes(finished_minutes, minutes):
+        was, now = (f"{m:g}" if m is not None else "null" for m in (finished_minutes, minutes))
         raise ConfigError(
-            f"stage {name} finished under max_minutes {finished_minutes} ({folder / WEIGHTS}), but its max_minutes "
-            f"is now {minutes}: set it back to {finished_minutes} to use these weights, or start a new run folder "
+            f"stage {name} finished under max_minutes {was} ({folder / WEIGHTS}), but its max_minutes "
+            f"is now {now}: set it back to {was} to use these weights, or start a new run folder "
             f"(another hydra.run.dir); to train this stage on instead, move {WEIGHTS} out of {folder} and rerun: it "
             f"resumes from {LAST}, counting the minutes that checkpoint holds"
         )
