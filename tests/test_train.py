@@ -102,6 +102,15 @@ def test_a_resumed_stage_counts_the_minutes_its_checkpoint_holds(compose_config,
     assert resumed["train_minutes"] > 0.5 * first["train_minutes"]
 
 
+def test_a_trainer_max_time_set_by_hand_is_no_stage_budget_and_a_rerun_is_skipped(compose_config, tmp_path):
+    cfg = compose_config("target=all", "stage=[finetune]", "+trainer.max_time=00:01:00:00")  # every stage's
+    train(cfg, tmp_path)
+    for folder in ("idm", "video/finetune"):
+        assert "max_minutes" not in json.loads((tmp_path / folder / "stage.json").read_text())
+    summary = train(cfg, tmp_path)
+    assert summary["idm"]["skipped"] and summary["video"][0]["skipped"]
+
+
 @pytest.mark.parametrize("overrides, message", [
     (["stage.finetune.max_minutes=0"], "stage.finetune.max_minutes must be a positive number of minutes or null"),
     (["stage.finetune.max_minutes=soon"], "stage.finetune.max_minutes must be a float or null"),

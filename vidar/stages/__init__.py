@@ -13,17 +13,17 @@ from __future__ import annotations
 
 import json
 import logging
-from datetime import timedelta
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from datetime import timedelta
 from functools import cached_property
 from pathlib import Path
 from typing import Any, Protocol
 
 import lightning as L
 import torch
-from lightning.pytorch.callbacks import Timer
 from hydra.utils import instantiate
+from lightning.pytorch.callbacks import Timer
 from omegaconf import DictConfig
 
 from vidar.atomic import write_json
@@ -231,16 +231,14 @@ class FrameStage(ABC):
         return build_trainer(self.run.runner, folder, self.settings.max_steps, model=self.model)
 
 
-def time_budget(trainer: L.Trainer) -> dict[str, Any]:
-    """For stage.json, where the stage had a wall-clock budget (`max_minutes`): the budget, the minutes it
-    trained (a resumed stage's include those its checkpoint held) and whether the budget, not `max_steps`,
-    ended it."""
+def time_budget(trainer: L.Trainer, max_minutes: float | None) -> dict[str, Any]:
+    """For stage.json, where the stage has its own wall-clock budget (`max_minutes`; a `trainer.max_time` set by
+    hand is not recorded): the budget, the minutes it trained (a resumed stage's include those its checkpoint
+    held) and whether the budget, not `max_steps`, ended it."""
     timer = next((c for c in trainer.callbacks if isinstance(c, Timer)), None)
-    remaining = timer.time_remaining() if timer is not None else None
-    if remaining is None:
+    if max_minutes is None or timer is None:
         return {}
-    elapsed = timer.time_elapsed()
-    return {"max_minutes": round((elapsed + remaining) / 60, 6), "train_minutes": round(elapsed / 60, 3),
+    return {"max_minutes": float(max_minutes), "train_minutes": round(timer.time_elapsed() / 60, 3),
             "stopped_by_time": trainer.global_step < trainer.max_steps}
 
 
@@ -305,10 +303,11 @@ def run_stage(stage: Stage, folder: Path) -> StageResult:
     checkpoint's step at most (`check_resume_step`).
     """
     name, module, identity = stage.name, stage.module, stage.identity
+    minutes = getattr(stage, "max_minutes", None)  # a video stage's time budget; the other stages have none
     folder.mkdir(parents=True, exist_ok=True)
     weights = folder / WEIGHTS
     if weights.exists():
-        check_finished_steps(name, folder, stage.max_steps, getattr(stage, "max_minutes", None))
+        check_finished_steps(name, folder, stage.max_steps, minutes)
         log.info("stage %s is finished (%s): loading its weights", name, weights)
         load_weights(module, weights, identity)
         return StageResult(name, folder, weights, None, -1, skipped=True)
@@ -332,7 +331,7 @@ def run_stage(stage: Stage, folder: Path) -> StageResult:
                         type(trainer.strategy).__name__)
         else:
             trainer.validate(module, datamodule=datamodule, verbose=False)
-    budget = time_budget(trainer)
+    budget = time_budget(trainer, minutes)
     if budget.get("stopped_by_time"):
         log.info("stage %s: its time budget (max_minutes %g) ended it at step %d of max_steps %d", name,
                  budget["max_minutes"], trainer.global_step, trainer.max_steps)
