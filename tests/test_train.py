@@ -95,11 +95,16 @@ def test_a_resumed_stage_counts_the_minutes_its_checkpoint_holds(compose_config,
 
     first = run(2)
     assert not first["stopped_by_time"] and first["global_step"] == 2 and first["train_minutes"] > 0
-    (tmp_path / "video/finetune/weights.safetensors").unlink()  # train on from the step-2 checkpoint
-    resumed = run(4)
-    assert (resumed["resumed_from_step"], resumed["global_step"]) == (2, 4)
-    # the checkpoint was saved before the first run's closing validation: its minutes are at most the first run's
-    assert resumed["train_minutes"] > 0.5 * first["train_minutes"]
+    folder = tmp_path / "video/finetune"
+    (folder / "weights.safetensors").unlink()  # train on to step 4 from the step-2 checkpoint
+    last = folder / "checkpoints/last.ckpt"
+    checkpoint = torch.load(last, weights_only=False)
+    timer = next(key for key in checkpoint["callbacks"] if "Timer" in key)
+    checkpoint["callbacks"][timer]["time_elapsed"]["train"] = 31 * 60.0  # as if it had trained 31 minutes
+    torch.save(checkpoint, last)
+    resumed = run(4)  # its 30 minutes are spent already: it ends where the checkpoint is
+    assert (resumed["resumed_from_step"], resumed["global_step"]) == (2, 2)
+    assert resumed["stopped_by_time"] and resumed["train_minutes"] >= 31
 
 
 def test_a_trainer_max_time_set_by_hand_is_no_stage_budget_and_a_rerun_is_skipped(compose_config, tmp_path):
