@@ -75,6 +75,9 @@ class Stage(Protocol):
     def max_steps(self) -> int:
         """The optimizer steps it trains for (`stage_steps` of its own setting)."""
 
+    max_minutes: float | None
+    """Its wall-clock budget, which its trainer stops at (`build_trainer`); None for none."""
+
     def trainer(self, folder: Path) -> L.Trainer:
         """A Lightning Trainer writing under `folder`."""
 
@@ -182,6 +185,7 @@ class FrameStage(ABC):
     and builds its model (which has an `identity`) and the LightningModule around it."""
 
     name: str
+    max_minutes = None  # no time budget: a frame model trains for its steps
 
     def __init__(self, run: Any, settings: Any, spec: Any) -> None:
         self.run, self.settings, self.spec = run, settings, spec
@@ -303,7 +307,7 @@ def run_stage(stage: Stage, folder: Path) -> StageResult:
     checkpoint's step at most (`check_resume_step`).
     """
     name, module, identity = stage.name, stage.module, stage.identity
-    minutes = getattr(stage, "max_minutes", None)  # a video stage's time budget; the other stages have none
+    minutes = stage.max_minutes
     folder.mkdir(parents=True, exist_ok=True)
     weights = folder / WEIGHTS
     if weights.exists():

@@ -27,6 +27,7 @@ class IDMTraining:
     """The IDM stage of a run, for the target embodiment `spec`."""
 
     name = "idm"
+    max_minutes = None  # no time budget: its cosine schedule is spread over its steps
 
     def __init__(self, run: TrainSettings, spec: EmbodimentSpec, run_dir: Path) -> None:
         self.run, self.spec, self.run_dir = run, spec, run_dir
