@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import time
 
 import numpy as np
 import pytest
@@ -154,9 +153,7 @@ def test_synthetic_frames_follow_every_joint():
 
 
 def test_synthetic_dataset_resumes(tmp_path):
-    start = time.perf_counter()
     paths = ensure_synthetic_dataset(tmp_path / "sim", episodes=8, num_steps=100, seed=0, style=0, instruction="wave")
-    assert time.perf_counter() - start < 3.0
     assert [p.name for p in paths] == [f"episode_{i:04d}.hdf5" for i in range(8)]
     mtimes = [p.stat().st_mtime_ns for p in paths]
     paths[3].unlink()

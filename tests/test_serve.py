@@ -375,15 +375,27 @@ def test_a_client_that_leaves_mid_request_frees_its_slot_and_a_late_reply_never_
 
 
 def test_healthz_answers_while_the_policy_is_busy():
-    with served(EchoPolicy(delay=2.0)) as (url, _):
+    class Busy(EchoPolicy):  # acts only once the test lets it
+        acting, release = threading.Event(), threading.Event()
+        released: list[bool] = []
+
+        @classmethod
+        def act_batch(cls, policies, observations, instructions):
+            cls.acting.set()
+            cls.released.append(cls.release.wait(TIMEOUT))
+            return super().act_batch(policies, observations, instructions)
+
+    with served(Busy()) as (url, _):
         with connect(url, open_timeout=TIMEOUT) as ws:
             ws.recv(timeout=TIMEOUT)
             ws.send(wire.pack(observation(1.0)))
-            time.sleep(0.2)
-            start = time.perf_counter()
-            health = json.loads(urllib.request.urlopen(url.replace("ws", "http", 1) + "/healthz", timeout=5).read())
-            assert time.perf_counter() - start < 1.0 and health["queued"] == 0 and health["clients"] == 1
+            assert Busy.acting.wait(TIMEOUT)
+            health = json.loads(urllib.request.urlopen(url.replace("ws", "http", 1) + "/healthz",
+                                                       timeout=TIMEOUT).read())
+            assert health["queued"] == 0 and health["clients"] == 1
+            Busy.release.set()
             assert np.all(wire.unpack(ws.recv(timeout=TIMEOUT))["actions"] == 1.0)
+    assert Busy.released == [True]  # /healthz was answered while the policy was still acting
 
 
 # --- the API key -------------------------------------------------------------------------------
@@ -583,9 +595,10 @@ def test_max_requests_counts_answers_not_errors():
         client.infer(observation(1.0))
         client.infer(observation(2.0))
         deadline = time.perf_counter() + TIMEOUT
-        while server._stop is not None and not server._stop.is_set() and time.perf_counter() < deadline:
+        while not server._loop.is_closed() and time.perf_counter() < deadline:
             time.sleep(0.05)
-        assert server.stats["answered"] == 2 and server.stats["errors"] == 1 and server._stop.is_set()
+        assert server.stats["answered"] == 2 and server.stats["errors"] == 1 and server._loop.is_closed()
+    # leaving `served` stops the server again: a server that stopped itself takes that calmly
 
 
 def test_a_failing_chunk_info_fails_its_reply_only_and_timings_keep_their_names():
@@ -655,11 +668,15 @@ def test_a_remote_policy_that_loses_its_connection_mid_episode_fails_loudly_or_r
 
 
 def test_a_slow_episode_start_does_not_hold_the_other_robots():
-    class SlowStart(EchoPolicy):
+    class SlowStart(EchoPolicy):  # its reset waits for the test (e.g. replay rendering its expert episode)
+        entered, release = threading.Event(), threading.Event()  # class-wide: each connection acts on a copy
+        released: list[bool] = []
+
         def reset(self, context):
             super().reset(context)
             if context.seed == 99:
-                time.sleep(2.0)  # e.g. replay rendering its expert episode
+                SlowStart.entered.set()
+                SlowStart.released.append(SlowStart.release.wait(TIMEOUT))
 
     with served(SlowStart()) as (url, _):
         other = WebsocketClientPolicy(url)
@@ -667,8 +684,8 @@ def test_a_slow_episode_start_does_not_hold_the_other_robots():
         slow = threading.Thread(target=lambda: WebsocketClientPolicy(url).infer(
             {**observation(2.0), "episode": {"seed": 99}}))
         slow.start()
-        time.sleep(0.3)
-        start = time.perf_counter()
-        assert np.all(other.infer(observation(3.0))["actions"] == 3.0)
-        assert time.perf_counter() - start < 1.0
+        assert SlowStart.entered.wait(TIMEOUT)
+        assert np.all(other.infer(observation(3.0))["actions"] == 3.0)  # answered while the slow reset waits
+        SlowStart.release.set()
         slow.join(TIMEOUT)
+    assert SlowStart.released == [True]  # the test ended the slow reset, not its wait's timeout

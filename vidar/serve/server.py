@@ -238,9 +238,14 @@ class PolicyServer:
         return f"ws://{host}:{self.port}"
 
     def stop(self) -> None:
-        """Stop serving (thread-safe)."""
-        if self._loop is not None and self._stop is not None:
-            self._loop.call_soon_threadsafe(self._stop.set)
+        """Stop serving (thread-safe). Nothing to do once the server has stopped itself (`max_requests`)."""
+        loop, stop = self._loop, self._stop
+        if loop is None or stop is None or loop.is_closed():
+            return
+        try:
+            loop.call_soon_threadsafe(stop.set)
+        except RuntimeError:  # the loop closed between the check and the call: the server has stopped
+            pass
 
     # --- connections ---------------------------------------------------------------------------
 
