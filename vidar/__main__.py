@@ -4,4 +4,5 @@ import sys
 
 from vidar.cli import main
 
-sys.exit(main())
+if __name__ == "__main__":  # not when a spawned process (idm_beside_video) imports the parent's main module
+    sys.exit(main())

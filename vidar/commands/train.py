@@ -5,9 +5,10 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import lightning as L
+import torch
 from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, OmegaConf, open_dict
 
@@ -22,11 +23,12 @@ from vidar.idm.codec_round_trip import require_codec
 from vidar.runs import EMBODIMENT_RECORD
 from vidar.stages.autoencoder import train_autoencoder
 from vidar.stages.bc import train_bc
+from vidar.stages.beside import IDMBeside, thread_split
 from vidar.stages.idm import require_video_run, train_idm
 from vidar.stages.progress import train_progress
 from vidar.stages.video import train_video
 from vidar.training.distributed import require_strategy
-from vidar.training.settings import TrainSettings
+from vidar.training.settings import TrainSettings, VideoStage
 
 log = logging.getLogger(__name__)
 
@@ -120,6 +122,16 @@ def preflight(run: TrainSettings) -> None:
                                   "has no `generate`; download it there, fix its root, or leave the stage out")
 
 
+def beside_callbacks(beside: IDMBeside | None, cfg: DictConfig) -> Callable[[VideoStage], list[L.Callback]] | None:
+    """A video stage's callbacks while the IDM trains beside it: all threads once the IDM ended, and a wait for it
+    before the stage's closing simulator evaluation, which decodes with it."""
+    if beside is None:
+        return None
+    evaluation = (cfg.get("callbacks") or {}).get("aloha_eval")
+    skipped = set((evaluation or {}).get("skip_stages") or [])
+    return lambda stage: [beside.callback(wait_at_end=evaluation is not None and stage.name not in skipped)]
+
+
 def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     """Train what `cfg.target` names, in `run_dir`; returns (and writes) a summary.
 
@@ -129,6 +141,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     require_strategy(cfg.trainer.get("strategy"))
     checked = TrainSettings.from_config(cfg)
     preflight(checked)  # before any data is collected or any stage trains
+    if checked.idm_beside_video:
+        thread_split(torch.get_num_threads())  # a ConfigError with fewer than 2 threads to share
     if checked.target in ("idm", "all"):  # the IDM's codec round trip: this run's autoencoder, trained first, or a file
         require_codec(checked.idm_train.codec_round_trip, run_dir,
                       trained_first=checked.target == "all" and checked.autoencoder is not None)
@@ -153,14 +167,20 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     if codec is not None:  # first: the IDM may train on its round trip (idm.train.codec_round_trip)
         r = train_autoencoder(run, codec, run_dir, spec)
         summary["autoencoder"] = r.as_dict()
-    if run.target in ("idm", "all"):  # before the video stages: their simulator evaluation decodes with this IDM
-        r = train_idm(run, run_dir, spec)
-        summary["idm"] = r.as_dict()
-    if run.progress is not None and run.target in ("progress", "all"):  # before the video stages, which rank with it
-        r = train_progress(run, run_dir, spec)
-        summary["progress"] = r.as_dict()
-    if run.target in ("video", "all"):
-        summary["video"] = [r.as_dict() for r in train_video(run, run_dir)]
+    beside = IDMBeside(cfg, run_dir, spec) if run.idm_beside_video else None
+    try:
+        if run.target in ("idm", "all") and beside is None:  # before the video stages: their evaluation decodes with it
+            summary["idm"] = train_idm(run, run_dir, spec).as_dict()
+        if run.progress is not None and run.target in ("progress", "all"):  # before the video stages: they rank with it
+            summary["progress"] = train_progress(run, run_dir, spec).as_dict()
+        if run.target in ("video", "all"):
+            summary["video"] = [r.as_dict() for r in train_video(run, run_dir, beside_callbacks(beside, cfg))]
+        if beside is not None:
+            beside.video_ended()
+            summary["idm"] = beside.result().as_dict()
+    finally:
+        if beside is not None:
+            beside.stop()
     if rank_zero_only.rank == 0:  # one writer under DDP
         summary["evaluations"] = evaluations(run_dir)
         write_json(run_dir / "train_summary.json", summary)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from datetime import timedelta
 from functools import cached_property
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, Sequence
 
 import lightning as L
 import torch
@@ -300,11 +300,12 @@ def check_resume_step(name: str, folder: Path, steps: int, resume_step: int | No
         )
 
 
-def run_stage(stage: Stage, folder: Path) -> StageResult:
+def run_stage(stage: Stage, folder: Path, callbacks: Sequence[L.Callback] = ()) -> StageResult:
     """Train one stage in `folder` (skip when done, resume when interrupted) and leave its weights.
 
     The stage's max_steps must be the one its weights were trained under (`check_finished_steps`), and its
-    checkpoint's step at most (`check_resume_step`).
+    checkpoint's step at most (`check_resume_step`). `callbacks` come before the configured ones (their end of
+    training first: e.g. `beside.TakeThreads` waiting for the IDM the closing evaluation decodes with).
     """
     name, module, identity = stage.name, stage.module, stage.identity
     minutes = stage.max_minutes
@@ -323,6 +324,7 @@ def run_stage(stage: Stage, folder: Path) -> StageResult:
     else:
         log.info("stage %s: starting in %s", name, folder)
     trainer = stage.trainer(folder)
+    trainer.callbacks[:0] = callbacks
     trainer.callbacks.append(StampIdentity(identity))
     datamodule = stage.datamodule
     trainer.fit(module, datamodule=datamodule, ckpt_path=str(last) if last.exists() else None)

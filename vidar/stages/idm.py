@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from functools import cached_property
 from pathlib import Path
+from typing import Sequence
 
 import lightning as L
 from lightning.pytorch.utilities import rank_zero_only
@@ -116,19 +117,21 @@ def load_reimagining(config) -> Reimagining | None:
     return Reimagining.from_run(config, module, cfg)
 
 
-def train_idm(run: TrainSettings, run_dir: Path, spec: EmbodimentSpec) -> StageResult:
+def train_idm(run: TrainSettings, run_dir: Path, spec: EmbodimentSpec,
+              callbacks: Sequence[L.Callback] = ()) -> StageResult:
     """Train the inverse dynamics model on the target demonstrations (and `idm.train.extra_data`, mixed in
     proportion to size); score it on every split (idm/metrics.json).
 
     The splits are the training episodes, the held-out target episodes (`val`) and each named source of
     `data.idm_eval` (e.g. held-out clean, `unseen_background` and `randomized` simulator episodes).
     `idm.train.val_train_episodes` also validates that many training episodes (`idm/train_accuracy`).
+    `callbacks` go to its trainer first (`run_stage`).
     """
     from vidar.idm.evaluate import write_idm_summary
     from vidar.idm.module import IDMModule
 
     training = IDMTraining(run, spec, run_dir)
-    result = run_stage(training, run_dir / "idm")
+    result = run_stage(training, run_dir / "idm", callbacks)
     if rank_zero_only.rank == 0:
         model = training.model
         if shards_parameters(run.runner.trainer.get("strategy")):  # the trained copy is left sharded: read the weights

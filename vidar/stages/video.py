@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Sequence
 
 import lightning as L
 import numpy as np
@@ -120,8 +120,10 @@ class VideoTraining:
                              model=self.backbone, max_minutes=self.max_minutes)
 
 
-def train_video(run: TrainSettings, run_dir: Path) -> list[StageResult]:
-    """Run the run's stages in order; each starts from the weights the previous one left in the module."""
+def train_video(run: TrainSettings, run_dir: Path,
+                callbacks: Callable[[VideoStage], Sequence[L.Callback]] | None = None) -> list[StageResult]:
+    """Run the run's stages in order; each starts from the weights the previous one left in the module.
+    `callbacks(stage)` are more callbacks for a stage's trainer, before the configured ones (`run_stage`)."""
     if not run.stages:
         raise ConfigError("no training stage configured; choose some with stage=[pretrain,finetune]")
     backbone = builders.build_backbone(run.backbone)
@@ -134,5 +136,5 @@ def train_video(run: TrainSettings, run_dir: Path) -> list[StageResult]:
         training = VideoTraining(run, stage, backbone, state)
         if fresh_each_stage and results:
             load_weights(training.module, results[-1].weights, training.identity)
-        results.append(run_stage(training, run_dir / "video" / stage.name))
+        results.append(run_stage(training, run_dir / "video" / stage.name, callbacks(stage) if callbacks else ()))
     return results

@@ -165,6 +165,8 @@ class TrainSettings:
     data: DictConfig
     runner: DictConfig
     """The Lightning nodes `trainer`, `callbacks` and `logger`, resolved (what `stages.build_trainer` reads)."""
+    idm_beside_video: bool = False
+    """`target=all`: the IDM trains in a second process beside the progress and video stages (`vidar.stages.beside`)."""
 
     @classmethod
     def from_config(cls, cfg: DictConfig) -> TrainSettings:
@@ -184,6 +186,10 @@ class TrainSettings:
             if stage.max_minutes is not None and not stage.max_minutes > 0:
                 raise ConfigError(f"stage.{stage.name}.max_minutes must be a positive number of minutes or null (no "
                                   f"time budget), got {stage.max_minutes}")
+        runner = runner_nodes(cfg)
+        beside = typed_value("idm_beside_video", cfg.get("idm_beside_video", False), "bool")
+        if beside:
+            check_beside(target, runner)
         return cls(
             target=target,
             seed=typed_seed(cfg.get("seed")),
@@ -197,8 +203,27 @@ class TrainSettings:
             autoencoder=autoencoder_settings(cfg.backbone),
             bc=typed(BCTrainSettings, as_mapping(cfg.get("bc")), "bc"),
             backbone=cfg.backbone, idm=cfg.idm, data=cfg.data,
-            runner=runner_nodes(cfg),
+            runner=runner, idm_beside_video=beside,
         )
+
+
+def check_beside(target: str, runner: DictConfig) -> None:
+    """A ConfigError where `idm_beside_video=true` cannot work: another target than `all`, a run of several
+    processes or devices, or a simulator evaluation during the video stages (it decodes with the finished IDM)."""
+    if target != "all":
+        raise ConfigError(f"idm_beside_video=true trains the IDM beside the video stages, which target={target} does "
+                          "not both train; set target=all or idm_beside_video=false")
+    trainer = runner.trainer
+    if isinstance(trainer.get("strategy"), DictConfig) or str(trainer.get("accelerator")) != "cpu" or \
+            str(trainer.get("devices")) != "1":
+        raise ConfigError(f"idm_beside_video=true shares one machine's CPU threads between two stages; it needs "
+                          f"trainer=cpu (accelerator cpu, devices 1, no strategy), got accelerator "
+                          f"{trainer.get('accelerator')}, devices {trainer.get('devices')}: set idm_beside_video=false")
+    every = (runner.callbacks.get("aloha_eval") or {}).get("every_n_steps")
+    if every is not None:
+        raise ConfigError(f"callbacks.aloha_eval.every_n_steps={every} evaluates the policy during the video stages, "
+                          "with the run's IDM, which idm_beside_video=true trains at the same time; set "
+                          "callbacks.aloha_eval.every_n_steps=null or idm_beside_video=false")
 
 
 def runner_nodes(cfg: DictConfig) -> DictConfig:
