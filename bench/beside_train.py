@@ -8,7 +8,7 @@ a second process on half of the threads while the progress and video stages trai
 one left takes all threads when the other ends. The rounds alternate the order of the two runs. The figure is
 the wall clock of each (and the CPU time its processes used), and in order / beside.
 
-Run: MUJOCO_GL=egl python bench/beside_train.py --out DIR [--idm-steps 300 --video-steps 300 --rounds 1]
+Run: MUJOCO_GL=egl python bench/beside_train.py --out DIR [--idm-steps 300 --video-steps 300 --rounds 1 --beside-first]
 """
 
 from __future__ import annotations
@@ -64,12 +64,13 @@ def main() -> None:
     parser.add_argument("--autoencoder-steps", type=int, default=100)
     parser.add_argument("--progress-steps", type=int, default=100)
     parser.add_argument("--rounds", type=int, default=1)
+    parser.add_argument("--beside-first", action="store_true", help="start with the run beside (then alternate)")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     collect_first(args)
     results: dict[str, list[dict[str, float]]] = {mode: [] for mode in MODES}
     for r in range(args.rounds):
-        order = list(MODES) if r % 2 == 0 else list(MODES)[::-1]
+        order = list(MODES) if (r + args.beside_first) % 2 == 0 else list(MODES)[::-1]
         for mode in order:
             folder = args.out / f"{mode.replace(' ', '_')}_{r}"
             if folder.exists():

@@ -46,8 +46,8 @@ def thread_split(total: int) -> tuple[int, int]:
 
 class TakeThreads(L.Callback):
     """Sets this process's torch threads to `threads` at the first training step after `ready()` is true (the
-    other process's stage has ended), once; `wait_at_end` waits for it at the end of training, before the
-    callbacks after this one (the closing evaluation)."""
+    other process's stage has ended), once. `wait()`, where given, is called at the end of training, before the
+    callbacks after this one (the closing evaluation): it returns once the other stage has ended."""
 
     def __init__(self, ready: Callable[[], bool], threads: int, wait: Callable[[], Any] | None = None,
                  what: str = "the other stage") -> None:
