@@ -20,7 +20,8 @@ def two_threads():
     torch.set_num_threads(before)
 
 
-def test_the_idm_trains_in_a_second_process_and_the_run_is_the_one_in_order(compose_config, tmp_path, two_threads):
+def test_the_idm_trains_in_a_second_process_with_its_own_log_and_a_rerun_skips_both(compose_config, tmp_path,
+                                                                                    two_threads):
     cfg = compose_config("stage=[finetune]", "idm_beside_video=true", "trainer.max_steps=-1",
                          "idm.train.max_steps=6", "stage.finetune.max_steps=3")
     summary = train(cfg, tmp_path)
