@@ -2,9 +2,9 @@
 second process while this one trains the progress and video stages, each on half of the CPU threads; whichever
 ends first hands its threads to the other.
 
-On 2 CPU cores the two stages side by side do 1.30 times the work a second of one after the other
-(bench/stage_overlap.py, docs/results/training.md): each thread does more work alone in its process than two
-threads do together on one model. The IDM's stage is the one `target=all` trains in order (`train_idm`): the same
+On 2 CPU cores each thread does more work alone in its own process than two threads do together on one model:
+a short recipe run finished 1.15 times sooner beside than in order (bench/beside_train.py,
+docs/results/training.md). The IDM's stage is the one `target=all` trains in order (`train_idm`): the same
 folder, checkpoints, resume and scores; its log is `idm/beside.log` as well as this process's standard error. A
 failure of the IDM stops the video stage at its next step with the IDM's error (both resume from their last
 checkpoints when the command is run again). A video stage whose closing simulator evaluation decodes with the
