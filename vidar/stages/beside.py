@@ -111,7 +111,7 @@ class IDMBeside:
             status, payload = self._reply()
             if status == "ok":
                 self._result = payload
-                self.process.join()
+                self.process.join(60)  # it exits once it has sent its result; stop() ends one that hangs on exit
                 log.info("idm_beside_video: the IDM's stage ended after %.1f min (step %d)",
                          (time.monotonic() - self.started) / 60, payload.global_step)
                 return True
