@@ -122,12 +122,12 @@ def preflight(run: TrainSettings) -> None:
                                   "has no `generate`; download it there, fix its root, or leave the stage out")
 
 
-def beside_callbacks(beside: IDMBeside | None, cfg: DictConfig) -> Callable[[VideoStage], list[L.Callback]] | None:
+def beside_callbacks(beside: IDMBeside | None, run: TrainSettings) -> Callable[[VideoStage], list[L.Callback]] | None:
     """A video stage's callbacks while the IDM trains beside it: all threads once the IDM ended, and a wait for it
     before the stage's closing simulator evaluation, which decodes with it."""
     if beside is None:
         return None
-    evaluation = (cfg.get("callbacks") or {}).get("aloha_eval")
+    evaluation = run.runner.callbacks.get("aloha_eval")
     skipped = set((evaluation or {}).get("skip_stages") or [])
     return lambda stage: [beside.callback(wait_at_end=evaluation is not None and stage.name not in skipped)]
 
@@ -174,7 +174,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
         if run.progress is not None and run.target in ("progress", "all"):  # before the video stages: they rank with it
             summary["progress"] = train_progress(run, run_dir, spec).as_dict()
         if run.target in ("video", "all"):
-            summary["video"] = [r.as_dict() for r in train_video(run, run_dir, beside_callbacks(beside, cfg))]
+            summary["video"] = [r.as_dict() for r in train_video(run, run_dir, beside_callbacks(beside, run))]
         if beside is not None:
             beside.video_ended()
             summary["idm"] = beside.result().as_dict()

@@ -117,8 +117,7 @@ class IDMBeside:
                 return True
             self._error = payload
         elif self._error is None and not alive:
-            self._error = (f"its process ended with exit code {self.process.exitcode} and no result (killed? out of "
-                           f"memory?); see idm/{BESIDE_LOG}")
+            self._error = self._died()
         if self._error is not None:
             raise TrainingError(f"the IDM, training beside the video stages (idm_beside_video=true), failed: "
                                 f"{self._error}\nRerun the same command to resume both from their last checkpoints")
@@ -129,8 +128,11 @@ class IDMBeside:
             return self._replies.recv()
         except EOFError:  # it closed its end without a reply: it died
             self.process.join(10)
-            return "error", (f"its process ended with exit code {self.process.exitcode} and no result (killed? out "
-                             f"of memory?); see idm/{BESIDE_LOG}")
+            return "error", self._died()
+
+    def _died(self) -> str:
+        return (f"its process ended with exit code {self.process.exitcode} and no result (killed? out of memory?); "
+                f"see idm/{BESIDE_LOG}")
 
     def result(self) -> StageResult:
         """The IDM's StageResult, waiting for it to end (it takes all threads once the video stages ended)."""
