@@ -17,7 +17,8 @@ target: all          # what to train: video | idm | progress (reranker=progress'
                      # below) | all (idm, progress when reranker=progress, then video)
 seed: 0
 idm_beside_video: false  # target=all on CPUs: the IDM trains in a second process beside the progress and video
-                         # stages, half of the threads each (vidar.stages.beside; a short recipe run 1.15x sooner on 2 cores)
+                         # stages, half of the threads each (vidar.stages.beside; a short recipe run 1.15x sooner on 2 cores);
+                         # the other targets train one model and ignore it
 
 video:               # the shared rectified-flow LightningModule (vidar.video.module)
   timestep_sampler: logit_normal   # uniform | logit_normal (t = sigmoid(N(mean, std)))

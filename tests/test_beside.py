@@ -49,7 +49,6 @@ def test_a_failing_idm_stops_the_video_stage_with_its_error(compose_config, tmp_
 
 
 @pytest.mark.parametrize("overrides, message", [
-    (["target=video"], "which target=video does not both train"),
     (["trainer=ddp"], "it needs trainer=cpu"),
     (["callbacks=sim_eval", "callbacks.aloha_eval.every_n_steps=10"], "every_n_steps=10 evaluates the policy during"),
 ])
@@ -58,6 +57,14 @@ def test_a_run_the_idm_cannot_train_beside_is_refused_before_it_starts(compose_c
     with pytest.raises(ConfigError, match=message):
         train(compose_config("idm_beside_video=true", *overrides), tmp_path)
     assert not (tmp_path / "idm").exists()
+
+
+def test_a_target_that_trains_one_model_trains_it_here(compose_config, tmp_path):
+    # an experiment may set idm_beside_video=true; target=idm (or video, progress, bc) trains one model, in this
+    # process, on this worker's one thread
+    summary = train(compose_config("idm_beside_video=true", "target=idm", "idm.train.max_steps=2"), tmp_path)
+    assert summary["idm"]["global_step"] == 2 and "video" not in summary
+    assert (tmp_path / "idm/weights.safetensors").exists() and not (tmp_path / "idm/beside.log").exists()
 
 
 def test_one_thread_has_nothing_to_share(compose_config, tmp_path):

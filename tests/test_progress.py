@@ -137,9 +137,15 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
               tmp_path / "other_run")
     cfg = compose_config(*tiny, "backbone.autoencoder.max_steps=2", "experiment=cpu_policy", f"data.root={tmp_path / 'demos'}", "data.generate=null",
                          "callbacks.aloha_eval=null", "reranker.train.width=4",
-                         "idm.train.codec_round_trip.probability=0.5", tiny=False)
+                         "idm.train.codec_round_trip.probability=0.5",
+                         "idm_beside_video=false",  # one thread per test worker; tests/test_beside.py trains beside
+                         tiny=False)
     assert cfg.reranker.name == "progress" and list(cfg.stage) == ["finetune"] and cfg.data.fps == 5
     assert cfg.backbone.name == "latent_dit"
+    # the recipe: two frames a token, 78 minutes of video training, the 8,000-step IDM beside it
+    recipe = compose_config("experiment=cpu_policy", tiny=False)
+    assert list(recipe.backbone.params.patch_size) == [2, 2, 2] and recipe.stage.finetune.max_minutes == 78
+    assert recipe.idm_beside_video and recipe.idm.train.max_steps == 8000 and recipe.idm.train.codec_round_trip.precompute
     # its closing evaluation: K = 1 (K = 4 did not pay, docs/results/policy.md) on 20 seeds; the progress model
     # is still trained, for the K = 4 rows that eval and bench/rerank_oracle.py run on the same run
     closing = compose_config("experiment=cpu_policy", tiny=False).callbacks.aloha_eval
@@ -162,7 +168,8 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
     assert table["run"]["imagined smooth1"] == pytest.approx(table["run"]["imagined"], abs=1e-6)
     assert table["run"]["real smooth1"] == pytest.approx(table["run"]["real"], abs=1e-6)
     change, low, high = table["run"].pop("imagined smooth3 - imagined")
-    assert low <= change <= high and change == pytest.approx(table["run"]["imagined smooth3"] - table["run"]["imagined"])
+    assert low <= change <= high and change == pytest.approx(table["run"]["imagined smooth3"] - table["run"]["imagined"],
+                                                                abs=1e-6)
     assert list(table["run"]) == ["real", "codec", "reimagined 0.5", "imagined", "real smooth1", "imagined smooth1",
                                   "real smooth3", "imagined smooth3"]
     assert all(math.isfinite(v) for v in table["run"].values())

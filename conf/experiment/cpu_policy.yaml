@@ -1,12 +1,12 @@
 # @package _global_
 # The whole policy from scratch on 2 CPU cores in one resumable command (issue 24): 24 clean transfer-cube
-# demonstrations collected, a frame autoencoder, the ResNet IDM (on real frames and their round trip through the
-# autoencoder), the progress reranker's model and the tiny DiT in the autoencoder's latent space
-# (backbone=latent_dit) trained on the target only, then the Vidar policy (K = 1, open loop) evaluated on 20
-# unseen seeds:
+# demonstrations collected, a frame autoencoder, the progress reranker's model and the tiny DiT in the
+# autoencoder's latent space (backbone=latent_dit, two frames a token) trained on the target only, for 78 minutes,
+# while the ResNet IDM (on real frames and their round trip through the autoencoder) trains beside them in a
+# second process; then the Vidar policy (K = 1, open loop) evaluated on 20 unseen seeds:
 #   python -m vidar train experiment=cpu_policy hydra.run.dir=RUN        # rerun the same line to resume
-# Test-time scaling on the same seeds (docs/results/policy.md), RERANKER = progress (trained by the run), heuristic,
-# consensus, action, random:
+# (85 min 6 s on 2 AMD EPYC cores, 1.70 GB, K = 1 8/20; docs/results/policy.md.) Test-time scaling on the same
+# seeds (docs/results/policy.md), RERANKER = progress (trained by the run), heuristic, consensus, action, random:
 #   python -m vidar eval policy=vidar policy.run=RUN policy.candidates=4 policy.mode=open_loop \
 #       policy.sampler=unipc policy.steps=10 reranker=RERANKER episodes=20 stop_on_success=true
 defaults:
@@ -16,11 +16,16 @@ defaults:
   - override /stage: [finetune]    # no pre-training: every minute goes to the target
 
 target: all
+idm_beside_video: true     # the IDM in a second process beside the video stage: the 8,000 IDM steps below fit the 100 minutes
+                           # (in order, with patches of one frame and 6,000 video steps: 106 min)
+backbone:
+  params:
+    patch_size: [2, 2, 2]  # two frames a token: 0.52x the step time of [1, 2, 2] (K = 1 11/40 against 6/40 in the same minutes)
 stage:
   finetune:
-    max_steps: 6000        # 57 min on 2 Xeon cores (0.57 s a step; 0.61-1.23 s on an AMD EPYC's 2): K = 1 success 2/20 at 3,000 steps, 5/20 at 6,000, 2/20 at 9,000
-    # (1,000-step IDM); with the 4,000-step IDM below, 2/20 at 3,000 and 4/20 at 6,000 (K = 4 progress 5/20), 87 min of training on the EPYC;
-    # with that IDM on codec round trips too, 5/20 at 6,000 (K = 4 progress 4/20), 78 min on the EPYC; a second run 4/20 (5/20), 83 min
+    max_steps: 30000       # a ceiling: the stage's minutes end it (13,300 steps on 2 AMD EPYC cores: 0.44 s a step beside the IDM, 0.25 alone)
+    max_minutes: 78        # with collection, autoencoder and the closing evaluation: 85 min on the EPYC's 2 cores
+    # earlier recipes, in order, patches of one frame, 6,000 steps: K = 1 4/20 and 5/20 (4,000-step IDM, 78 and 83 min), 8/20 (8,000-step IDM, 106 min)
     # the backbone's constant rate, no EMA: with video.ema_decay=0.999 and lr_decay=cosine, K = 1 0/20 (docs/results/policy.md)
 
 data:
@@ -35,14 +40,14 @@ data:
 
 idm:
   train:
-    max_steps: 4000        # 14-23 min on an AMD EPYC's 2 cores: with the same video model, K = 1 success 0/20 after 1,000 IDM steps, 4/20 after 4,000
-    # (with the round trip below, 4/20 -> 7/20 at 8,000 steps on another video model, but 40 min: the recipe past 100; from scratch
-    # with 8,000 steps and codec_round_trip.precompute=true, K = 1 8/20 and K = 4 progress 4/20, 106 min on a slower day of the EPYC)
+    max_steps: 8000        # 36 min beside the video stage on an AMD EPYC's 2 cores: with the same video model, K = 1 0/20 after 1,000 IDM steps,
+    # 4/20 after 4,000, and on another video model with the round trip below 4/20 -> 7/20 from 4,000 to 8,000 steps
     codec_round_trip:      # half of each batch through the run's frozen autoencoder (trained first): with the same video model, K = 1 4/20 -> 8/20
       probability: 0.5
       latent_noise: 0.0    # 0.3 (27.4 dB round trips): 7/20
+      precompute: true     # the training frames' round trips computed once (20 s), not every step
   optim:
-    warmup_steps: 400
+    warmup_steps: 800
 
 reranker:
   train:

@@ -166,7 +166,8 @@ class TrainSettings:
     runner: DictConfig
     """The Lightning nodes `trainer`, `callbacks` and `logger`, resolved (what `stages.build_trainer` reads)."""
     idm_beside_video: bool = False
-    """`target=all`: the IDM trains in a second process beside the progress and video stages (`vidar.stages.beside`)."""
+    """The IDM trains in a second process beside the progress and video stages (`vidar.stages.beside`): the key
+    `idm_beside_video=true` with `target=all`; the other targets train one model, with nothing beside it."""
 
     @classmethod
     def from_config(cls, cfg: DictConfig) -> TrainSettings:
@@ -187,9 +188,9 @@ class TrainSettings:
                 raise ConfigError(f"stage.{stage.name}.max_minutes must be a positive number of minutes or null (no "
                                   f"time budget), got {stage.max_minutes}")
         runner = runner_nodes(cfg)
-        beside = typed_value("idm_beside_video", cfg.get("idm_beside_video", False), "bool")
+        beside = typed_value("idm_beside_video", cfg.get("idm_beside_video", False), "bool") and target == "all"
         if beside:
-            check_beside(target, runner)
+            check_beside(runner)
         return cls(
             target=target,
             seed=typed_seed(cfg.get("seed")),
@@ -207,12 +208,9 @@ class TrainSettings:
         )
 
 
-def check_beside(target: str, runner: DictConfig) -> None:
-    """A ConfigError where `idm_beside_video=true` cannot work: another target than `all`, a run of several
-    processes or devices, or a simulator evaluation during the video stages (it decodes with the finished IDM)."""
-    if target != "all":
-        raise ConfigError(f"idm_beside_video=true trains the IDM beside the video stages, which target={target} does "
-                          "not both train; set target=all or idm_beside_video=false")
+def check_beside(runner: DictConfig) -> None:
+    """A ConfigError where `idm_beside_video=true` cannot work: a run of several processes or devices, or a
+    simulator evaluation during the video stages (it decodes with the finished IDM)."""
     trainer = runner.trainer
     if isinstance(trainer.get("strategy"), DictConfig) or str(trainer.get("accelerator")) != "cpu" or \
             str(trainer.get("devices")) != "1":
