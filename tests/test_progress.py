@@ -130,6 +130,7 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
 
     # the experiment has no pre-training mixture and chooses latent_dit itself
     tiny = [o for o in [*TINY_DATA, *LATENT] if not o.startswith(("data.mixture", "backbone="))]
+    tiny.append("idm_beside_video=false")  # one thread per test worker; tests/test_beside.py trains beside
     ensure_synthetic_dataset(tmp_path / "demos", episodes=3, num_steps=40)  # for the simulator's demonstrations
     with pytest.raises(ConfigError, match=r"data generate \(kind=synthetic\) has keys .* that its generator does not"):
         train(compose_config(*tiny, "experiment=cpu_policy", f"data.root={tmp_path / 'other'}",
@@ -137,9 +138,7 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
               tmp_path / "other_run")
     cfg = compose_config(*tiny, "backbone.autoencoder.max_steps=2", "experiment=cpu_policy", f"data.root={tmp_path / 'demos'}", "data.generate=null",
                          "callbacks.aloha_eval=null", "reranker.train.width=4",
-                         "idm.train.codec_round_trip.probability=0.5",
-                         "idm_beside_video=false",  # one thread per test worker; tests/test_beside.py trains beside
-                         tiny=False)
+                         "idm.train.codec_round_trip.probability=0.5", tiny=False)
     assert cfg.reranker.name == "progress" and list(cfg.stage) == ["finetune"] and cfg.data.fps == 5
     assert cfg.backbone.name == "latent_dit"
     # the recipe: two frames a token, 78 minutes of video training, the 8,000-step IDM beside it

@@ -65,6 +65,7 @@ callbacks:
     episodes: 20
     policy_factory:
       policy:
-        # K = 1: on 40 paired seeds K = 4 with `progress` succeeded in 10 against K = 1's 15, and even a perfect pick
-        # among the four candidates in 13 (bench/rerank_oracle.py); K = 1 also evaluates about 3.5 times faster
+        # K = 1: on 40 paired seeds K = 4 with `progress` succeeded in 13 against K = 1's 18 (this recipe) and in 10 against
+        # 15 (the in-order one, where even a perfect pick among the four candidates reached 13, bench/rerank_oracle.py);
+        # K = 1 also evaluates about 3 times faster
         candidates: 1
