@@ -1,7 +1,9 @@
 """One accelerator check of at most 8 minutes: what the CPU figures cannot say about a GPU.
 
-1. The CPU recipe's training speed there (`experiment=cpu_policy`'s tiny DiT: dim 192, depth 4, 1x8x8
-   patches, 8 frames of 72x64, batch 4; fp32 and bf16 autocast), and what its video stage costs there.
+1. The CPU recipe's training speed there (`experiment=cpu_policy`'s video model: the tiny DiT, dim 192, depth 4,
+   2x2x2 patches, in the latent space of a frame autoencoder of width 16, 8 latent channels, 72x64 -> 18x16,
+   random init; 8 frames, batch 4; fp32 and bf16 autocast), and how many steps its 78-minute video stage
+   would train there.
 2. bf16 train-step model-FLOP utilisation of the Wan2.2 TI2V-5B transformer at real width (24 heads of 128,
    FFN 14,336; random init, bf16 weights and AdamW), at 61 frames of 640x736 (48x16x40x46 latents, 7,360
    tokens) with 512 text tokens, with as many of its 30 blocks as fit in memory. FLOPs are counted by
@@ -62,17 +64,31 @@ def timed(fn: Callable[[], object], device: torch.device, repeats: int) -> float
 # --- 1. the CPU recipe's tiny DiT ------------------------------------------------------------------
 
 def recipe_module(tiny: bool):
-    from vidar.backbones.tiny_dit import TinyDiT
+    """The recipe's video model (conf/experiment/cpu_policy.yaml, conf/backbone/latent_dit.yaml), randomly
+    initialised: its autoencoder saved to a temporary file for LatentDiT to load, as a run's stage would be."""
+    import tempfile
+    from pathlib import Path
+
+    from vidar.backbones.frame_autoencoder import FrameAutoencoder, FrameAutoencoderModule
+    from vidar.backbones.latent_dit import LatentDiT
+    from vidar.checkpoints import save_weights
     from vidar.video.module import VideoDiffusionModule
 
     size = dict(dim=32, depth=1, heads=2, text_dim=16, text_layers=1) if tiny else dict(
         dim=192, depth=4, heads=6, text_dim=64, text_layers=2)
-    return VideoDiffusionModule(TinyDiT(patch_size=(1, 8, 8), **size), lr=5e-4, warmup_steps=0, sample_steps=10,
-                                sampler="unipc", guidance_scale=2.0, sample_shift=3.0)
+    codec = FrameAutoencoder(width=4 if tiny else 16, latent_channels=8, levels=2)
+    with tempfile.TemporaryDirectory() as folder:
+        weights = Path(folder) / "autoencoder.safetensors"
+        save_weights(FrameAutoencoderModule(codec, 1.0, 0, 0.0), weights, codec.identity)
+        backbone = LatentDiT(pretrained=str(weights), patch_size=(2, 2, 2), concat_first_frame=True, prediction="x",
+                             **size)
+    return VideoDiffusionModule(backbone, lr=5e-4, warmup_steps=0, sample_steps=10, sampler="unipc",
+                                guidance_scale=2.0, sample_shift=3.0)
 
 
-def recipe_training(device: torch.device, tiny: bool, steps: int, recipe_steps: int = 3000) -> dict:
-    """Seconds per training step of the recipe's video model, fp32 and bf16 autocast."""
+def recipe_training(device: torch.device, tiny: bool, steps: int, recipe_minutes: float = 78.0) -> dict:
+    """Seconds per training step of the recipe's video model, fp32 and bf16 autocast, and the steps of its
+    `recipe_minutes` video stage at that speed (13,300 on 2 AMD EPYC cores, docs/results/policy.md)."""
     figures = {}
     for precision in ("fp32", "bf16"):
         module = recipe_module(tiny).to(device)
@@ -88,7 +104,7 @@ def recipe_training(device: torch.device, tiny: bool, steps: int, recipe_steps: 
             optimizer.step()
 
         seconds = timed(lambda: [step() for _ in range(steps)], device, 1) / steps
-        figures[precision] = {"s_per_step": seconds, "video_stage_min": seconds * recipe_steps / 60}
+        figures[precision] = {"s_per_step": seconds, "steps_in_video_stage": int(recipe_minutes * 60 / seconds)}
     return figures
 
 
