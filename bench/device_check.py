@@ -2,7 +2,7 @@
 
 1. The CPU recipe's training speed there (`experiment=cpu_policy`'s video model: the tiny DiT, dim 192, depth 4,
    2x2x2 patches, in the latent space of a frame autoencoder of width 16, 8 latent channels, 72x64 -> 18x16,
-   random init; 8 frames, batch 4; fp32 and bf16 autocast), and how many steps its 78-minute video stage
+   random init; 8 frames, batch 4; fp32 and bf16 autocast), and how many steps its 90-minute video stage
    would train there.
 2. bf16 train-step model-FLOP utilisation of the Wan2.2 TI2V-5B transformer at real width (24 heads of 128,
    FFN 14,336; random init, bf16 weights and AdamW), at 61 frames of 640x736 (48x16x40x46 latents, 7,360
@@ -86,9 +86,9 @@ def recipe_module(tiny: bool):
                                 guidance_scale=2.0, sample_shift=3.0)
 
 
-def recipe_training(device: torch.device, tiny: bool, steps: int, recipe_minutes: float = 78.0) -> dict:
+def recipe_training(device: torch.device, tiny: bool, steps: int, recipe_minutes: float = 90.0) -> dict:
     """Seconds per training step of the recipe's video model, fp32 and bf16 autocast, and the steps of its
-    `recipe_minutes` video stage at that speed (13,300 on 2 AMD EPYC cores, docs/results/policy.md)."""
+    `recipe_minutes` video stage at that speed (15,781 on 2 AMD EPYC cores, docs/results/policy.md)."""
     figures = {}
     for precision in ("fp32", "bf16"):
         module = recipe_module(tiny).to(device)

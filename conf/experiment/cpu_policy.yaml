@@ -1,11 +1,11 @@
 # @package _global_
 # The whole policy from scratch on 2 CPU cores in one resumable command (issue 24): 24 clean transfer-cube
 # demonstrations collected, a frame autoencoder, the progress reranker's model and the tiny DiT in the
-# autoencoder's latent space (backbone=latent_dit, two frames a token) trained on the target only, for 78 minutes,
+# autoencoder's latent space (backbone=latent_dit, two frames a token) trained on the target only, for 90 minutes,
 # while the ResNet IDM (on real frames and their round trip through the autoencoder) trains beside them in a
 # second process; then the Vidar policy (K = 1, open loop) evaluated on 20 unseen seeds:
 #   python -m vidar train experiment=cpu_policy hydra.run.dir=RUN        # rerun the same line to resume
-# (85 min 6 s on 2 AMD EPYC cores, 1.70 GB, K = 1 8/20; docs/results/policy.md.) Test-time scaling on the same
+# (about 98 min on 2 AMD EPYC cores, 1.70 GB, K = 1 10/20 and 26/40; docs/results/policy.md.) Test-time scaling on the same
 # seeds (docs/results/policy.md), RERANKER = progress (trained by the run), heuristic, consensus, action, random:
 #   python -m vidar eval policy=vidar policy.run=RUN policy.candidates=4 policy.mode=open_loop \
 #       policy.sampler=unipc policy.steps=10 reranker=RERANKER episodes=20 stop_on_success=true
@@ -23,8 +23,9 @@ backbone:
     patch_size: [2, 2, 2]  # two frames a token: 0.52x the step time of [1, 2, 2] (K = 1 11/40 against 6/40 in the same minutes)
 stage:
   finetune:
-    max_steps: 30000       # a ceiling: the stage's minutes end it (13,300 steps on 2 AMD EPYC cores: 0.44 s a step beside the IDM, 0.25 alone)
-    max_minutes: 78        # with collection, autoencoder and the closing evaluation: 85 min on the EPYC's 2 cores
+    max_steps: 30000       # a ceiling: the stage's minutes end it (15,781 steps on 2 AMD EPYC cores: 0.44 s a step beside the IDM, 0.25 alone)
+    max_minutes: 90        # with collection, autoencoder and the closing evaluation about 98 min on the EPYC's 2 cores; on 40 paired
+                           # seeds K = 1 26/40 against 18/40 at 78 minutes (13,300 steps, 85 min in all)
     # earlier recipes, in order, patches of one frame, 6,000 steps: K = 1 4/20 and 5/20 (4,000-step IDM, 78 and 83 min), 8/20 (8,000-step IDM, 106 min)
     # the backbone's constant rate, no EMA: with video.ema_decay=0.999 and lr_decay=cosine, K = 1 0/20 (docs/results/policy.md)
 
