@@ -147,7 +147,7 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
     assert recipe.idm_beside_video and recipe.idm.train.max_steps == 8000 and recipe.idm.train.codec_round_trip.precompute
     # its closing evaluation: K = 1 (K = 4 did not pay, docs/results/policy.md) on 20 seeds; the progress model
     # is still trained, for the K = 4 rows that eval and bench/rerank_oracle.py run on the same run
-    closing = compose_config("experiment=cpu_policy", tiny=False).callbacks.aloha_eval
+    closing = recipe.callbacks.aloha_eval
     assert closing.policy_factory.policy.candidates == 1 and closing.episodes == 20
     summary = train(cfg, tmp_path / "run")
     assert summary["idm"]["global_step"] == 2 and summary["progress"]["global_step"] == 2
