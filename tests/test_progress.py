@@ -149,6 +149,7 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
     # is still trained, for the K = 4 rows that eval and bench/rerank_oracle.py run on the same run
     closing = recipe.callbacks.aloha_eval
     assert closing.policy_factory.policy.candidates == 1 and closing.episodes == 20
+    assert list(closing.skip_stages) == ["pretrain", "idm"]  # no replay evaluation: its minutes go to the video stage
     summary = train(cfg, tmp_path / "run")
     assert summary["idm"]["global_step"] == 2 and summary["progress"]["global_step"] == 2
     assert summary["autoencoder"]["global_step"] == 2

@@ -183,6 +183,18 @@ def test_callback_stays_idle_for_a_module_its_factory_has_no_policy_for(tmp_path
     assert callback.history == [] and not (tmp_path / "eval").exists()
 
 
+def test_a_stage_named_in_skip_stages_is_not_evaluated(tmp_path):
+    seen = []
+    callback = AlohaEvalCallback(lambda module: seen.append(module) or ImaginingScripted(chunk=200), episodes=1,
+                                 skip_stages=["pretrain", "idm"], **SMALL)
+    for stage, evaluated in (("idm", False), ("finetune", True)):
+        trainer = L.Trainer(max_steps=1, accelerator="cpu", logger=False, callbacks=[callback], enable_progress_bar=False,
+                            enable_model_summary=False, enable_checkpointing=False, default_root_dir=tmp_path / stage)
+        trainer.fit(TinyModule(), DataLoader(TensorDataset(torch.randn(2, 2)), batch_size=2))
+        assert (tmp_path / stage / "eval").is_dir() == evaluated
+    assert len(seen) == 1 and len(callback.history) == 1  # the finetune stage's closing evaluation only
+
+
 class BrokenPolicy(ScriptedPolicy):
     def act(self, observation, instruction):
         return np.zeros((3, 13))

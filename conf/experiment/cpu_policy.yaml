@@ -64,6 +64,9 @@ callbacks:
     every_n_train_steps: 250
   aloha_eval:
     episodes: 20
+    skip_stages: [pretrain, idm]   # no replay evaluation of the IDM (14.5 min of its process, 14/20): once it ends the video
+                                   # stage has both threads (0.25 s a step against 0.44); python -m vidar eval policy=replay
+                                   # policy.run=RUN measures it after
     policy_factory:
       policy:
         # K = 1: on 40 paired seeds K = 4 with `progress` succeeded in 13 against K = 1's 18 (this recipe) and in 10 against
