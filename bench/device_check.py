@@ -1,9 +1,8 @@
 """One accelerator check of at most 8 minutes: what the CPU figures cannot say about a GPU.
 
-1. The CPU recipe's training speed there (`experiment=cpu_policy`'s video model: the tiny DiT, dim 192, depth 4,
-   2x2x2 patches, in the latent space of a frame autoencoder of width 16, 8 latent channels, 72x64 -> 18x16,
-   random init; 8 frames, batch 4; fp32 and bf16 autocast), and how many steps its 90-minute video stage
-   would train there.
+1. The CPU recipe's training speed there (`experiment=cpu_policy`'s video model as that config composes it: the
+   tiny DiT with two frames a token in the latent space of a frame autoencoder, random init; a batch of its
+   clips; fp32 and bf16 autocast), and how many steps its time-budgeted video stage would train there.
 2. bf16 train-step model-FLOP utilisation of the Wan2.2 TI2V-5B transformer at real width (24 heads of 128,
    FFN 14,336; random init, bf16 weights and AdamW), at 61 frames of 640x736 (48x16x40x46 latents, 7,360
    tokens) with 512 text tokens, with as many of its 30 blocks as fit in memory. FLOPs are counted by
@@ -63,38 +62,57 @@ def timed(fn: Callable[[], object], device: torch.device, repeats: int) -> float
 
 # --- 1. the CPU recipe's tiny DiT ------------------------------------------------------------------
 
-def recipe_module(tiny: bool):
-    """The recipe's video model (conf/experiment/cpu_policy.yaml, conf/backbone/latent_dit.yaml), randomly
-    initialised: its autoencoder saved to a temporary file for LatentDiT to load, as a run's stage would be."""
+TINY_RECIPE = ["backbone.params.dim=32", "backbone.params.depth=1", "backbone.params.heads=2", "backbone.params.text_dim=16",
+               "backbone.params.text_layers=1", "backbone.autoencoder.width=4"]
+
+
+def recipe_config(tiny: bool):
+    """`experiment=cpu_policy` composed as `train` composes it (at tiny width with `tiny`), so the check measures
+    the recipe's sizes, clip shape and minutes as they are configured."""
+    from hydra import compose, initialize_config_dir
+
+    from vidar.paths import config_dir
+
+    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
+        return compose("train", overrides=["experiment=cpu_policy", *(TINY_RECIPE if tiny else [])])
+
+
+def recipe_module(cfg):
+    """The recipe's video model, randomly initialised: its autoencoder (the config's sizes) saved to a temporary
+    file for the latent backbone to load, as the run's autoencoder stage would leave it."""
     import tempfile
     from pathlib import Path
 
-    from vidar.backbones.frame_autoencoder import FrameAutoencoder, FrameAutoencoderModule
-    from vidar.backbones.latent_dit import LatentDiT
-    from vidar.checkpoints import save_weights
-    from vidar.video.module import VideoDiffusionModule
+    from omegaconf import open_dict
 
-    size = dict(dim=32, depth=1, heads=2, text_dim=16, text_layers=1) if tiny else dict(
-        dim=192, depth=4, heads=6, text_dim=64, text_layers=2)
-    codec = FrameAutoencoder(width=4 if tiny else 16, latent_channels=8, levels=2)
+    from vidar.backbones.frame_autoencoder import FrameAutoencoder, FrameAutoencoderModule
+    from vidar.checkpoints import save_weights
+    from vidar.runs import video_model
+
+    sizes = cfg.backbone.autoencoder
+    codec = FrameAutoencoder(width=sizes.width, latent_channels=sizes.latent_channels, levels=sizes.levels)
     with tempfile.TemporaryDirectory() as folder:
         weights = Path(folder) / "autoencoder.safetensors"
         save_weights(FrameAutoencoderModule(codec, 1.0, 0, 0.0), weights, codec.identity)
-        backbone = LatentDiT(pretrained=str(weights), patch_size=(2, 2, 2), concat_first_frame=True, prediction="x",
-                             **size)
-    return VideoDiffusionModule(backbone, lr=5e-4, warmup_steps=0, sample_steps=10, sampler="unipc",
-                                guidance_scale=2.0, sample_shift=3.0)
+        with open_dict(cfg):
+            cfg.backbone.pretrained = str(weights)
+        return video_model(folder, cfg)
 
 
-def recipe_training(device: torch.device, tiny: bool, steps: int, recipe_minutes: float = 90.0) -> dict:
-    """Seconds per training step of the recipe's video model, fp32 and bf16 autocast, and the steps of its
-    `recipe_minutes` video stage at that speed (15,781 on 2 AMD EPYC cores, docs/results/policy.md)."""
-    figures = {}
+def recipe_training(device: torch.device, tiny: bool, steps: int) -> dict:
+    """Seconds per training step of the recipe's video model on a batch of its clips, fp32 and bf16 autocast,
+    and the steps its time-budgeted video stage would train at that speed (15,781 in 90 minutes on 2 AMD EPYC
+    cores, docs/results/policy.md)."""
+    cfg = recipe_config(tiny)
+    data, minutes = cfg.data, float(cfg.stage.finetune.max_minutes)
+    figures = {"config": {"patch_size": list(cfg.backbone.params.patch_size), "dim": cfg.backbone.params.dim,
+                          "depth": cfg.backbone.params.depth, "clip": [data.batch_size, data.num_frames, 3, data.height,
+                                                                       data.width], "video_minutes": minutes}}
     for precision in ("fp32", "bf16"):
-        module = recipe_module(tiny).to(device)
-        optimizer = torch.optim.AdamW(module.backbone.trainable_parameters(), lr=5e-4)
-        video = torch.rand(4, 8, 3, 72, 64, device=device) * 2 - 1
-        prompts = ["transfer the cube"] * 4
+        module = recipe_module(cfg).to(device)
+        optimizer = torch.optim.AdamW(module.backbone.trainable_parameters(), lr=cfg.backbone.optim.lr)
+        video = torch.rand(data.batch_size, data.num_frames, 3, data.height, data.width, device=device) * 2 - 1
+        prompts = ["transfer the cube"] * data.batch_size
 
         def step() -> None:
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
@@ -104,19 +122,20 @@ def recipe_training(device: torch.device, tiny: bool, steps: int, recipe_minutes
             optimizer.step()
 
         seconds = timed(lambda: [step() for _ in range(steps)], device, 1) / steps
-        figures[precision] = {"s_per_step": seconds, "steps_in_video_stage": int(recipe_minutes * 60 / seconds)}
+        figures[precision] = {"s_per_step": seconds, "steps_in_video_stage": int(minutes * 60 / seconds)}
     return figures
 
 
 def recipe_sampling(device: torch.device, tiny: bool, repeats: int) -> dict:
     """K = 1 vs K = 3 in one batched call of the recipe's pipeline (10 UniPC steps, guidance 2)."""
-    module = recipe_module(tiny).to(device).eval()
+    cfg = recipe_config(tiny)
+    module = recipe_module(cfg).to(device).eval()
     pipeline = module.pipeline()
-    first = torch.rand(1, 3, 72, 64, device=device) * 2 - 1
+    first = torch.rand(1, 3, cfg.data.height, cfg.data.width, device=device) * 2 - 1
     out = {}
     for k in (1, 3):
         with torch.no_grad():
-            out[f"k{k}_s"] = timed(lambda: pipeline(first, ["transfer the cube"], 8, seeds=list(range(k))), device,
+            out[f"k{k}_s"] = timed(lambda: pipeline(first, ["transfer the cube"], cfg.data.num_frames, seeds=list(range(k))), device,
                                    repeats)
     out["k3_over_k1"] = out["k3_s"] / out["k1_s"]
     return out
