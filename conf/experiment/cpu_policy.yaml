@@ -5,8 +5,8 @@
 # while the ResNet IDM (on real frames and their round trip through the autoencoder) trains beside them in a
 # second process; then the Vidar policy (K = 1, open loop) evaluated on 20 unseen seeds:
 #   python -m vidar train experiment=cpu_policy hydra.run.dir=RUN        # rerun the same line to resume
-# (about 98 min on 2 AMD EPYC cores, 1.70 GB, K = 1 10/20 and 26/40; docs/results/policy.md.) Test-time scaling on the same
-# seeds (docs/results/policy.md), RERANKER = progress (trained by the run), heuristic, consensus, action, random:
+# (97 min on 2 AMD EPYC cores, 1.58 GB; two runs, K = 1 16/40 (K = 4 `consensus` 21/40) and 26/40; docs/results/policy.md.)
+# Test-time scaling on the same seeds (docs/results/policy.md), RERANKER = progress (trained by the run), heuristic, consensus, action, random:
 #   python -m vidar eval policy=vidar policy.run=RUN policy.candidates=4 policy.mode=open_loop \
 #       policy.sampler=unipc policy.steps=10 reranker=RERANKER episodes=20 stop_on_success=true
 defaults:
@@ -23,9 +23,9 @@ backbone:
     patch_size: [2, 2, 2]  # two frames a token: 0.52x the step time of [1, 2, 2] (K = 1 11/40 against 6/40 in the same minutes)
 stage:
   finetune:
-    max_steps: 30000       # a ceiling: the stage's minutes end it (15,781 steps on 2 AMD EPYC cores: 0.44 s a step beside the IDM, 0.25 alone)
-    max_minutes: 90        # with collection, autoencoder and the closing evaluation about 98 min on the EPYC's 2 cores; on 40 paired
-                           # seeds K = 1 26/40 against 18/40 at 78 minutes (13,300 steps, 85 min in all)
+    max_steps: 30000       # a ceiling: the stage's minutes end it (16,883 steps on 2 AMD EPYC cores: 0.46 s a step beside the IDM, 0.27 alone)
+    max_minutes: 90        # with collection, autoencoder and the closing evaluation 97 min on the EPYC's 2 cores; two runs, the same
+                           # but for the video model's floating-point path, K = 1 16/40 and 26/40 on 40 paired seeds (18/40 at 78 minutes)
     # earlier recipes, in order, patches of one frame, 6,000 steps: K = 1 4/20 and 5/20 (4,000-step IDM, 78 and 83 min), 8/20 (8,000-step IDM, 106 min)
     # the backbone's constant rate, no EMA: with video.ema_decay=0.999 and lr_decay=cosine, K = 1 0/20 (docs/results/policy.md)
 
