@@ -62,8 +62,8 @@ def timed(fn: Callable[[], object], device: torch.device, repeats: int) -> float
 
 # --- 1. the CPU recipe's tiny DiT ------------------------------------------------------------------
 
-TINY_RECIPE = ["backbone.params.dim=32", "backbone.params.depth=1", "backbone.params.heads=2", "backbone.params.text_dim=16",
-               "backbone.params.text_layers=1", "backbone.autoencoder.width=4"]
+TINY_RECIPE = ["backbone.params.dim=32", "backbone.params.depth=1", "backbone.params.heads=2",
+               "backbone.params.text_dim=16", "backbone.params.text_layers=1", "backbone.autoencoder.width=4"]
 
 
 def recipe_config(tiny: bool):
@@ -101,7 +101,7 @@ def recipe_module(cfg):
 
 def recipe_training(device: torch.device, tiny: bool, steps: int) -> dict:
     """Seconds per training step of the recipe's video model on a batch of its clips, fp32 and bf16 autocast,
-    and the steps its time-budgeted video stage would train at that speed (15,781 in 90 minutes on 2 AMD EPYC
+    and the steps its time-budgeted video stage would train at that speed (16,883 in 90 minutes on 2 AMD EPYC
     cores, docs/results/policy.md)."""
     cfg = recipe_config(tiny)
     data, minutes = cfg.data, float(cfg.stage.finetune.max_minutes)
@@ -135,8 +135,8 @@ def recipe_sampling(device: torch.device, tiny: bool, repeats: int) -> dict:
     out = {}
     for k in (1, 3):
         with torch.no_grad():
-            out[f"k{k}_s"] = timed(lambda: pipeline(first, ["transfer the cube"], cfg.data.num_frames, seeds=list(range(k))), device,
-                                   repeats)
+            out[f"k{k}_s"] = timed(lambda: pipeline(first, ["transfer the cube"], cfg.data.num_frames,
+                                                    seeds=list(range(k))), device, repeats)
     out["k3_over_k1"] = out["k3_s"] / out["k1_s"]
     return out
 

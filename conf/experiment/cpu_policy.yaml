@@ -6,7 +6,8 @@
 # second process; then the Vidar policy (K = 1, open loop) evaluated on 20 unseen seeds:
 #   python -m vidar train experiment=cpu_policy hydra.run.dir=RUN        # rerun the same line to resume
 # (97 min on 2 AMD EPYC cores, 1.58 GB; two runs, K = 1 16/40 (K = 4 `consensus` 21/40) and 26/40; docs/results/policy.md.)
-# Test-time scaling on the same seeds (docs/results/policy.md), RERANKER = progress (trained by the run), heuristic, consensus, action, random:
+# Test-time scaling on the same seeds, RERANKER = consensus (the best measured), progress (trained by the run), action,
+# heuristic, random:
 #   python -m vidar eval policy=vidar policy.run=RUN policy.candidates=4 policy.mode=open_loop \
 #       policy.sampler=unipc policy.steps=10 reranker=RERANKER episodes=20 stop_on_success=true
 defaults:
