@@ -99,11 +99,10 @@ def recipe_module(cfg):
         return video_model(folder, cfg)
 
 
-def recipe_training(device: torch.device, tiny: bool, steps: int) -> dict:
+def recipe_training(device: torch.device, cfg, steps: int) -> dict:
     """Seconds per training step of the recipe's video model on a batch of its clips, fp32 and bf16 autocast,
     and the steps its time-budgeted video stage would train at that speed (16,883 in 90 minutes on 2 AMD EPYC
     cores, docs/results/policy.md)."""
-    cfg = recipe_config(tiny)
     data, minutes = cfg.data, float(cfg.stage.finetune.max_minutes)
     figures = {"config": {"patch_size": list(cfg.backbone.params.patch_size), "dim": cfg.backbone.params.dim,
                           "depth": cfg.backbone.params.depth, "clip": [data.batch_size, data.num_frames, 3, data.height,
@@ -126,9 +125,8 @@ def recipe_training(device: torch.device, tiny: bool, steps: int) -> dict:
     return figures
 
 
-def recipe_sampling(device: torch.device, tiny: bool, repeats: int) -> dict:
+def recipe_sampling(device: torch.device, cfg, repeats: int) -> dict:
     """K = 1 vs K = 3 in one batched call of the recipe's pipeline (10 UniPC steps, guidance 2)."""
-    cfg = recipe_config(tiny)
     module = recipe_module(cfg).to(device).eval()
     pipeline = module.pipeline()
     first = torch.rand(1, 3, cfg.data.height, cfg.data.width, device=device) * 2 - 1
@@ -231,8 +229,9 @@ def main(argv: list[str] | None = None) -> dict:
     sizes, repeats = (TINY, 1) if args.tiny else (REAL, 3)
     report: dict = {"device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
                     "torch": torch.__version__, "tiny": args.tiny}
-    report["recipe_training"] = recipe_training(device, args.tiny, steps=2 if args.tiny else 20)
-    report["recipe_sampling"] = recipe_sampling(device, args.tiny, repeats)
+    recipe = recipe_config(args.tiny)  # composed once: both parts measure the same config
+    report["recipe_training"] = recipe_training(device, recipe, steps=2 if args.tiny else 20)
+    report["recipe_sampling"] = recipe_sampling(device, recipe, repeats)
     report["wan22_train_mfu"] = wan_mfu(device, sizes, args.tiny, args.peak_tflops * 1e12, repeats, budget)
     blocks = report["wan22_train_mfu"].get("blocks")
     if blocks is None or (budget.left() < 90 and not args.tiny):
