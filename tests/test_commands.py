@@ -101,18 +101,22 @@ def test_the_evaluation_judges_the_averaged_weights_the_stage_exports(average_fi
     assert module.layer.bias.item() != pytest.approx(raw[5])
 
 
-def test_a_cosine_stage_ends_at_a_zero_learning_rate_and_a_constant_one_at_its_rate(compose_config, tmp_path):
+def test_cosine_and_cooldown_stages_end_at_a_zero_learning_rate_and_a_constant_one_at_its_rate(compose_config,
+                                                                                                 tmp_path):
     rates = {}
-    for decay in ("constant", "cosine"):
+    for decay in ("constant", "cosine", "cooldown"):
         cfg = compose_config("target=video", "stage=[finetune]", "trainer.max_steps=4", "stage.finetune.warmup_steps=1",
                              f"stage.finetune.lr_decay={decay}", "callbacks.checkpoint.every_n_train_steps=1")
         train(cfg, tmp_path / decay)
         checkpoint = torch.load(tmp_path / decay / "video/finetune/checkpoints/last.ckpt", weights_only=True)
         rates[decay] = checkpoint["lr_schedulers"][0]["_last_lr"][0]
         lr = cfg.backbone.optim.lr
-    assert rates == {"constant": pytest.approx(lr), "cosine": pytest.approx(0.0, abs=1e-12)}
-    with pytest.raises(ConfigError, match=r"stage.finetune.lr_decay must be one of constant, cosine, got 'linear'"):
+    zero = pytest.approx(0.0, abs=1e-12)
+    assert rates == {"constant": pytest.approx(lr), "cosine": zero, "cooldown": zero}
+    with pytest.raises(ConfigError, match=r"stage.finetune.lr_decay must be one of constant, cosine, cooldown, got "):
         TrainSettings.from_config(compose_config("stage.finetune.lr_decay=linear"))
+    with pytest.raises(ConfigError, match=r"stage.finetune.lr_cooldown is the fraction .* in \(0, 1\]; got 1.5"):
+        TrainSettings.from_config(compose_config("stage.finetune.lr_cooldown=1.5"))
 
 
 def readme_commands() -> list[str]:

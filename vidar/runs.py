@@ -47,13 +47,14 @@ def resolve_device(name: str | torch.device | None) -> torch.device:
 
 def video_module(video: VideoSettings, optim: Optim, fps: float, backbone,
                  encoding_cache: EncodingCache | None = None, lr_decay: str = "constant",
-                 state_encoder: StateEncoder | None = None) -> VideoDiffusionModule:
+                 state_encoder: StateEncoder | None = None, lr_cooldown: float = 0.2) -> VideoDiffusionModule:
     """The shared video LightningModule of a run: the `video` settings, an optimizer and its decay after the
     warm-up, the clips' frame rate, and the state encoder when G conditions on the joint state."""
     from vidar.video.module import VideoDiffusionModule
 
     return VideoDiffusionModule(
         backbone, lr=optim.lr, warmup_steps=optim.warmup_steps, weight_decay=optim.weight_decay, lr_decay=lr_decay,
+        lr_cooldown=lr_cooldown,
         timestep_sampler=video.timestep_sampler, timestep_shift=video.timestep_shift, logit_mean=video.logit_mean,
         logit_std=video.logit_std, text_dropout=video.text_dropout, guidance_scale=video.guidance_scale,
         sample_steps=video.sample_steps, sample_shift=video.sample_shift, fps=fps, val_samples=video.val_samples,

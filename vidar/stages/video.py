@@ -95,7 +95,7 @@ class VideoTraining:
     def module(self) -> L.LightningModule:
         return video_module(self.run.video, self.stage.optim(self.run.backbone_optim), self.run.clips.fps,
                             self.backbone, encoding_cache(self.run, self.backbone), lr_decay=self.stage.lr_decay,
-                            state_encoder=self.state)
+                            lr_cooldown=self.stage.lr_cooldown, state_encoder=self.state)
 
     @cached_property
     def datamodule(self) -> VideoDataModule:

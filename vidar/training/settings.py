@@ -80,6 +80,9 @@ class VideoStage:
     lr: float | None
     warmup_steps: int | None
     lr_decay: str = field(metadata={"choices": SCHEDULES})
+    lr_cooldown: float
+    """Under `lr_decay: cooldown`, the last fraction of the stage's budget (its steps or its minutes, whichever
+    ends it) over which the rate falls linearly to 0."""
 
     def optim(self, backbone: Optim) -> Optim:
         """The stage's optimizer: its own lr and warm-up where set, else the backbone's."""
@@ -187,6 +190,9 @@ class TrainSettings:
             if stage.max_minutes is not None and not stage.max_minutes > 0:
                 raise ConfigError(f"stage.{stage.name}.max_minutes must be a positive number of minutes or null (no "
                                   f"time budget), got {stage.max_minutes}")
+            if not 0.0 < stage.lr_cooldown <= 1.0:
+                raise ConfigError(f"stage.{stage.name}.lr_cooldown is the fraction of the stage's budget the rate "
+                                  f"decays over, in (0, 1]; got {stage.lr_cooldown}")
         runner = runner_nodes(cfg)
         beside = typed_value("idm_beside_video", cfg.get("idm_beside_video", False), "bool") and target == "all"
         if beside:

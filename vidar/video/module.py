@@ -16,7 +16,7 @@ from vidar.backbones.base import Backbone, TextCondition
 from vidar.errors import ConfigError
 from vidar.training.checks import require_finite_loss
 from vidar.training.distributed import clip_gradients, sharded
-from vidar.training.schedules import SCHEDULES, adamw_with_warmup
+from vidar.training.schedules import SCHEDULES, adamw_with_warmup, budget_spent
 from vidar.video import flow
 from vidar.video.cache import EncodingCache
 from vidar.video.pipeline import VideoPipeline
@@ -44,6 +44,7 @@ class VideoDiffusionModule(L.LightningModule):
         warmup_steps: int = 200,
         weight_decay: float = 0.1,
         lr_decay: str = "constant",
+        lr_cooldown: float = 0.2,
         betas: Sequence[float] = (0.9, 0.999),
         eps: float = 1e-8,
         timestep_sampler: flow.TimestepKind = "logit_normal",
@@ -177,8 +178,10 @@ class VideoDiffusionModule(L.LightningModule):
         parameters = list(self.backbone.trainable_parameters())
         if self.state_encoder is not None:
             parameters += list(self.state_encoder.parameters())
-        return adamw_with_warmup(parameters, hp.lr, hp.warmup_steps, hp.weight_decay,
-                                 betas=tuple(hp.betas), eps=hp.eps, decay=hp.lr_decay, total_steps=total)
+        spent = (lambda: budget_spent(self.trainer)) if hp.lr_decay == "cooldown" else None
+        return adamw_with_warmup(parameters, hp.lr, hp.warmup_steps, hp.weight_decay, betas=tuple(hp.betas),
+                                 eps=hp.eps, decay=hp.lr_decay, total_steps=total, spent=spent,
+                                 cooldown=hp.lr_cooldown)
 
     # --- sampling ------------------------------------------------------------------------------
 
