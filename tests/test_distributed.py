@@ -53,6 +53,8 @@ def test_two_process_ddp_on_cpu_trains_through_the_cli_and_the_ranks_agree(run_c
         "train", *TINY, "target=video", "stage=[finetune]", "trainer=ddp", "trainer.accelerator=cpu",
         "trainer.devices=2", "trainer.precision=32-true", "trainer.strategy.process_group_backend=gloo",
         "+callbacks.rank_weights._target_=test_distributed.RankWeights", f"+callbacks.rank_weights.folder={digests}",
+        # the cool-down reads the stage's clock each step: rank 0's, broadcast, so that the ranks step at one rate
+        "stage.finetune.lr_decay=cooldown", "stage.finetune.max_minutes=30",
         f"hydra.run.dir={tmp_path / 'run'}", timeout=TWO_PROCESSES_S,
         env={"PYTHONPATH": os.pathsep.join(filter(None, [str(TESTS), os.environ.get("PYTHONPATH")]))},
     )
