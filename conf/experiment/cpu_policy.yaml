@@ -5,7 +5,8 @@
 # while the ResNet IDM (on real frames and their round trip through the autoencoder) trains beside them in a
 # second process; then the Vidar policy (K = 1, open loop) evaluated on 20 unseen seeds:
 #   python -m vidar train experiment=cpu_policy hydra.run.dir=RUN        # rerun the same line to resume
-# (97 min on 2 AMD EPYC cores, 1.58 GB; two runs, K = 1 16/40 (K = 4 `consensus` 21/40) and 26/40; docs/results/policy.md.)
+# (97 min on 2 AMD EPYC cores, 1.58 GB; two runs on 80 seeds, K = 1 30/80 and 46/80, K = 4 `consensus` 42/80 and
+# 50/80; docs/results/policy.md.)
 # Test-time scaling on the same seeds, RERANKER = consensus (the best measured), progress (trained by the run), action,
 # heuristic, random:
 #   python -m vidar eval policy=vidar policy.run=RUN policy.candidates=4 policy.mode=open_loop \
