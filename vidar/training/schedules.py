@@ -85,5 +85,6 @@ def adamw_with_warmup(parameters, lr: float, warmup_steps: int, weight_decay: fl
     import torch
 
     optimizer = torch.optim.AdamW(parameters, lr=lr, betas=betas, eps=eps, weight_decay=weight_decay)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, warmup_then(decay, warmup_steps, total_steps, spent, cooldown))
+    factor = warmup_then(decay, warmup_steps, total_steps, spent, cooldown)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
     return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
