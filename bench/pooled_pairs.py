@@ -2,8 +2,11 @@
 or other seeds of the same run), a row's episodes paired with the same folder's vidar_k1 on the same seeds; the
 paired differences of all the folders together, with a 95% bootstrap interval (the differences resampled as one
 set, 2,000 times) and the exact two-sided sign test on the seeds where the two rows differ (McNemar's exact test).
+With --reference-outs, each OUT's row is paired with the reference row of the matching folder instead: two runs
+compared on the same seeds.
 
 Run: python bench/pooled_pairs.py --row vidar_k4_consensus OUT_A OUT_A_more OUT_B ...
+     python bench/pooled_pairs.py --row vidar_k1 OUT_C OUT_C_more --reference-outs OUT_B OUT_B_more
 """
 
 from __future__ import annotations
@@ -27,20 +30,27 @@ def sign_test(won: int, lost: int) -> float:
     return min(1.0, 2.0 * tail)
 
 
-def pairs(out: Path, row: str, reference: str) -> list[tuple[dict, dict]]:
-    """(reference episode, row episode) for each seed both rows of `out` hold."""
-    found = {}
-    for name in (reference, row):
-        path = out / name / "results.json"
-        if not path.is_file():
-            raise SystemExit(f"{path} is missing: run bench/cpu_policy.py with --out {out} and that row first")
-        found[name] = by_seed(json.loads(path.read_text()))
-    shared = sorted(set(found[reference]) & set(found[row]))
-    return [(found[reference][s], found[row][s]) for s in shared]
+def episodes_of(out: Path, name: str) -> dict[int, dict]:
+    path = out / name / "results.json"
+    if not path.is_file():
+        raise SystemExit(f"{path} is missing: run bench/cpu_policy.py with --out {out} and that row first")
+    return by_seed(json.loads(path.read_text()))
 
 
-def pooled(outs: list[Path], row: str, reference: str = "vidar_k1") -> dict:
-    episodes = [pair for out in outs for pair in pairs(out, row, reference)]
+def pairs(out: Path, row: str, reference: str, reference_out: Path | None = None) -> list[tuple[dict, dict]]:
+    """(reference episode, row episode) for each seed both rows hold: `row` of `out`, `reference` of
+    `reference_out` (by default `out` too)."""
+    base, other = episodes_of(reference_out or out, reference), episodes_of(out, row)
+    return [(base[s], other[s]) for s in sorted(set(base) & set(other))]
+
+
+def pooled(outs: list[Path], row: str, reference: str = "vidar_k1",
+           reference_outs: list[Path] | None = None) -> dict:
+    if reference_outs is not None and len(reference_outs) != len(outs):
+        raise SystemExit(f"--reference-outs gives {len(reference_outs)} folders for {len(outs)} OUT folders: give "
+                         "one for each, in the same order")
+    episodes = [pair for out, ref in zip(outs, reference_outs or [None] * len(outs))
+                for pair in pairs(out, row, reference, ref)]
     if not episodes:
         raise SystemExit(f"no seed is in both {reference} and {row} of {', '.join(map(str, outs))}")
     base = np.array([float(a["success"]) for a, _ in episodes])
@@ -66,8 +76,12 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("outs", nargs="+", type=Path, help="OUT folders of bench/cpu_policy.py")
     parser.add_argument("--row", required=True, help="the row paired against --reference, e.g. vidar_k4_consensus")
     parser.add_argument("--reference", default="vidar_k1")
+    parser.add_argument("--reference-outs", nargs="+", type=Path, default=None, metavar="OUT",
+                        help="take --reference from these folders, one for each OUT in the same order (another run's "
+                             "evaluation on the same seeds) instead of from the OUT folders themselves")
     args = parser.parse_args(argv)
-    text = line(args.row, args.reference, pooled(args.outs, args.row, args.reference))
+    result = pooled(args.outs, args.row, args.reference, args.reference_outs)
+    text = line(args.row, args.reference, result)
     print(text)
     return text
 
