@@ -141,9 +141,10 @@ def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(co
                          "idm.train.codec_round_trip.probability=0.5", tiny=False)
     assert cfg.reranker.name == "progress" and list(cfg.stage) == ["finetune"] and cfg.data.fps == 5
     assert cfg.backbone.name == "latent_dit"
-    # the recipe: two frames a token, 90 minutes of video training, the 8,000-step IDM beside it
+    # the recipe: two frames a token, 90 minutes of video training ending in a cool-down, the 8,000-step IDM beside it
     recipe = compose_config("experiment=cpu_policy", tiny=False)
     assert list(recipe.backbone.params.patch_size) == [2, 2, 2] and recipe.stage.finetune.max_minutes == 90
+    assert recipe.stage.finetune.lr_decay == "cooldown" and recipe.stage.finetune.lr_cooldown == 0.2
     assert recipe.idm_beside_video and recipe.idm.train.max_steps == 8000 and recipe.idm.train.codec_round_trip.precompute
     # its closing evaluation: K = 1 (K = 4 did not pay, docs/results/policy.md) on 20 seeds; the progress model
     # is still trained, for the K = 4 rows that eval and bench/rerank_oracle.py run on the same run

@@ -5,8 +5,8 @@
 # while the ResNet IDM (on real frames and their round trip through the autoencoder) trains beside them in a
 # second process; then the Vidar policy (K = 1, open loop) evaluated on 20 unseen seeds:
 #   python -m vidar train experiment=cpu_policy hydra.run.dir=RUN        # rerun the same line to resume
-# (97 min on 2 AMD EPYC cores, 1.58 GB; two runs on 80 seeds, K = 1 30/80 and 46/80, K = 4 `consensus` 42/80 and
-# 50/80; docs/results/policy.md.)
+# (98 min on 2 AMD EPYC cores, 1.55 GB, K = 1 51/80 on 80 seeds with the cool-down below; two runs at a constant rate:
+# K = 1 30/80 and 46/80, K = 4 `consensus` 42/80 and 50/80; docs/results/policy.md.)
 # Test-time scaling on the same seeds, RERANKER = consensus (the best measured), progress (trained by the run), action,
 # heuristic, random:
 #   python -m vidar eval policy=vidar policy.run=RUN policy.candidates=4 policy.mode=open_loop \
@@ -28,6 +28,8 @@ stage:
     max_steps: 30000       # a ceiling: the stage's minutes end it (16,883 steps on 2 AMD EPYC cores: 0.46 s a step beside the IDM, 0.27 alone)
     max_minutes: 90        # with collection, autoencoder and the closing evaluation 97 min on the EPYC's 2 cores; two runs, the same
                            # but for the video model's floating-point path, K = 1 16/40 and 26/40 on 40 paired seeds (18/40 at 78 minutes)
+    lr_decay: cooldown     # the rate constant, then linear to 0 over the last 18 minutes (lr_cooldown 0.2): K = 1 51/80 against the
+                           # constant rate's 30/80 and 46/80; from the same step-12,000 weights at the constant rate 40/80 (+0.14, 95% CI 0.00, +0.275)
     # earlier recipes, in order, patches of one frame, 6,000 steps: K = 1 4/20 and 5/20 (4,000-step IDM, 78 and 83 min), 8/20 (8,000-step IDM, 106 min)
     # the backbone's constant rate, no EMA: with video.ema_decay=0.999 and lr_decay=cosine, K = 1 0/20 (docs/results/policy.md)
 
