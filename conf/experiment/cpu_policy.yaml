@@ -5,8 +5,8 @@
 # while the ResNet IDM (on real frames and their round trip through the autoencoder) trains beside them in a
 # second process; then the Vidar policy (K = 1, open loop) evaluated on 20 unseen seeds:
 #   python -m vidar train experiment=cpu_policy hydra.run.dir=RUN        # rerun the same line to resume
-# (98 min on 2 AMD EPYC cores, 1.55 GB, K = 1 51/80 on 80 seeds with the cool-down below; two runs at a constant rate:
-# K = 1 30/80 and 46/80, K = 4 `consensus` 42/80 and 50/80; docs/results/policy.md.)
+# (98 min on 2 AMD EPYC cores, 1.55 GB, K = 1 51/80 on 80 seeds with the cool-down below, K = 4 `consensus` 33/40;
+# two runs at a constant rate: K = 1 30/80 and 46/80, K = 4 `consensus` 42/80 and 50/80; docs/results/policy.md.)
 # Test-time scaling on the same seeds, RERANKER = consensus (the best measured), progress (trained by the run), action,
 # heuristic, random:
 #   python -m vidar eval policy=vidar policy.run=RUN policy.candidates=4 policy.mode=open_loop \
