@@ -23,7 +23,6 @@ from typing import Any, Protocol, Sequence
 import lightning as L
 import torch
 from hydra.utils import instantiate
-from lightning.pytorch.callbacks import Timer
 from omegaconf import DictConfig
 
 from vidar.atomic import write_json
@@ -31,6 +30,7 @@ from vidar.checkpoints import IDENTITY_KEY, LAST, WEIGHTS, check_checkpoint, loa
 from vidar.errors import ConfigError
 from vidar.nodes import plain
 from vidar.training.distributed import build_strategy, sharded
+from vidar.training.schedules import fit_timer
 from vidar.training.settings import callback_nodes
 
 log = logging.getLogger(__name__)
@@ -239,7 +239,7 @@ def time_budget(trainer: L.Trainer, max_minutes: float | None) -> dict[str, Any]
     """For stage.json, where the stage has its own wall-clock budget (`max_minutes`; a `trainer.max_time` set by
     hand is not recorded): the budget, the minutes it trained (a resumed stage's include those its checkpoint
     held) and whether the budget, not `max_steps`, ended it."""
-    timer = next((c for c in trainer.callbacks if isinstance(c, Timer)), None)
+    timer = fit_timer(trainer)
     if max_minutes is None or timer is None:
         return {}
     return {"max_minutes": float(max_minutes), "train_minutes": round(timer.time_elapsed() / 60, 3),

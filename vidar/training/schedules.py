@@ -60,18 +60,22 @@ def warmup_then(decay: str, warmup_steps: int, total_steps: int | None, spent: C
     raise ValueError(f"unknown learning-rate decay {decay!r}; choose one of {', '.join(SCHEDULES)}")
 
 
-def budget_spent(trainer) -> float:
-    """The fraction of a Lightning fit's budget used: the larger of its steps over `max_steps` and its training
-    time over `max_time` (Lightning's Timer, which a resumed run restores from its checkpoint). Rank 0's figure on
-    every rank, so that all ranks step at one rate."""
+def fit_timer(trainer):
+    """The Lightning Timer that `max_time` adds to a trainer (restored from the checkpoint on resume), or None."""
     from lightning.pytorch.callbacks import Timer
 
+    return next((c for c in trainer.callbacks if isinstance(c, Timer)), None)
+
+
+def budget_spent(trainer) -> float:
+    """The fraction of a Lightning fit's budget used: the larger of its steps over `max_steps` and its training
+    time over `max_time` (`fit_timer`). Rank 0's figure on every rank, so that all ranks step at one rate."""
     spent = trainer.global_step / trainer.max_steps if trainer.max_steps and trainer.max_steps > 0 else 0.0
-    for timer in (c for c in trainer.callbacks if isinstance(c, Timer)):
-        remaining = timer.time_remaining()
-        if remaining is not None:
-            elapsed = timer.time_elapsed()
-            spent = max(spent, elapsed / max(elapsed + remaining, 1e-9))
+    timer = fit_timer(trainer)
+    remaining = timer.time_remaining() if timer is not None else None
+    if remaining is not None:
+        elapsed = timer.time_elapsed()
+        spent = max(spent, elapsed / max(elapsed + remaining, 1e-9))
     return min(1.0, float(trainer.strategy.broadcast(spent)))
 
 
