@@ -44,7 +44,8 @@ def data_overrides(root: Path, episodes: int, heldout: int) -> list[str]:
 
 
 def train_overrides(steps: int) -> list[str]:
-    return ["target=idm", f"idm.train.max_steps={steps}", f"idm.optim.warmup_steps={max(1, steps // 10)}",
+    # "~experiment": the base config these figures were measured on, not the embedded default's recipe
+    return ["~experiment", "target=idm", f"idm.train.max_steps={steps}", f"idm.optim.warmup_steps={max(1, steps // 10)}",
             "trainer.val_check_interval=250", "trainer.enable_progress_bar=false", "callbacks=default"]
 
 

@@ -11,7 +11,9 @@ defaults:
   - callbacks: sim_eval
   - logger: csv
   - _self_
-  - experiment: null # a named experiment (conf/experiment/): experiment=idm_table4 reproduces one row in one command
+  - experiment: quickstart  # the embedded default (conf/experiment/quickstart.yaml); another named experiment replaces
+                            # it (experiment=idm_table4 reproduces one row in one command), and '~experiment'
+                            # leaves the base config below alone, which e.g. backbone=wan22 builds on
 
 target: all          # what to train: video | idm | progress (reranker=progress's model) | bc (the baseline
                      # below) | all (idm, progress when reranker=progress, then video)
@@ -67,6 +69,7 @@ hydra:
       hydra.run.dir to resume from the last checkpoint of the unfinished stage.
     footer: |
       Examples:
-        python -m vidar train                                   # embedded default, no downloads
-        python -m vidar train target=video trainer.max_steps=50 stage=[finetune]
+        python -m vidar train                                   # the embedded default (experiment=quickstart), no downloads
+        python -m vidar train experiment=cpu_policy             # the whole policy from scratch on 2 CPU cores, 98 min
+        python -m vidar train '~experiment' backbone=wan22 backbone.pretrained=DIR   # from the base config alone
         python -m vidar train -m video.timestep_shift=1,3       # one run per value

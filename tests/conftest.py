@@ -51,6 +51,19 @@ LATENT = ["backbone=latent_dit", "backbone.params.dim=64", "backbone.params.dept
           "backbone.autoencoder.width=8", "backbone.autoencoder.latent_channels=4", "backbone.autoencoder.batch_size=8"]
 
 
+def bare(overrides: list[str]) -> list[str]:
+    """`train` overrides on the base config: `~experiment` drops the embedded default's experiment
+    (conf/experiment/quickstart.yaml, in conf/train.yaml's defaults), which TINY and most tests do not shrink and do
+    not mean to test; overrides that name an experiment keep theirs."""
+    if any(o.lstrip("+~").startswith("experiment") for o in overrides):
+        return overrides
+    # beside the other overrides: Hydra's command line takes them as one run of positional arguments
+    values_of = {"--cfg", "-c", "--package", "-p", "--info", "-i"}
+    first = next((i for i, o in enumerate(overrides)
+                  if not o.startswith("-") and (i == 0 or overrides[i - 1] not in values_of)), len(overrides))
+    return [*overrides[:first], "~experiment", *overrides[first:]]
+
+
 def pytest_configure(config):
     """Each pytest-xdist worker gets its share of the cores, for its own torch and the processes it starts.
 
@@ -75,22 +88,28 @@ def cache_dir(tmp_path_factory) -> Path:
 
 @pytest.fixture
 def compose_config(cache_dir, monkeypatch):
-    """Compose a command's real config with the TINY overrides plus the test's own."""
+    """Compose a command's real config with the TINY overrides plus the test's own; `train` starts from the base
+    config (`bare`) unless the test names an experiment or asks for the embedded `default`."""
     monkeypatch.setenv("VIDAR_CACHE", str(cache_dir))
 
-    def make(*overrides: str, command: str = "train", tiny: bool = True) -> DictConfig:
+    def make(*overrides: str, command: str = "train", tiny: bool = True, default: bool = False) -> DictConfig:
+        overrides = [*(TINY if tiny and command == "train" else []), *overrides]
         with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
-            return compose(command, overrides=[*(TINY if tiny and command == "train" else []), *overrides])
+            return compose(command, overrides=overrides if default or command != "train" else bare(overrides))
 
     return make
 
 
 @pytest.fixture
 def run_cli(cache_dir):
-    """Run `python -m vidar ...` in a subprocess; returns the CompletedProcess."""
+    """Run `python -m vidar ...` in a subprocess; returns the CompletedProcess. `train` composes the base config
+    (`bare`) unless `default` or an experiment is given."""
 
-    def run(*args: str, env: dict[str, str] | None = None, timeout: float = 300, **kwargs) -> subprocess.CompletedProcess:
+    def run(*args: str, env: dict[str, str] | None = None, timeout: float = 300, default: bool = False,
+            **kwargs) -> subprocess.CompletedProcess:
         full_env = {**os.environ, "VIDAR_CACHE": str(cache_dir), "HYDRA_FULL_ERROR": "0", **(env or {})}
+        if args and args[0] == "train" and not default:
+            args = ("train", *bare(list(args[1:])))
         return subprocess.run([sys.executable, "-m", "vidar", *args], capture_output=True, text=True,
                               env=full_env, timeout=timeout, cwd=kwargs.get("cwd", ROOT))
 
@@ -131,7 +150,7 @@ def tiny_run(tmp_path_factory, cache_dir):
     """A tiny `target=all` run (IDM and video model, 2 steps each) on synthetic data, trained through the CLI."""
     run = tmp_path_factory.mktemp("tiny_run")
     env = {**os.environ, "VIDAR_CACHE": str(cache_dir), "HYDRA_FULL_ERROR": "0"}
-    result = subprocess.run([sys.executable, "-m", "vidar", "train", *TINY, "stage=[finetune]", f"hydra.run.dir={run}"],
+    result = subprocess.run([sys.executable, "-m", "vidar", "train", *bare([*TINY, "stage=[finetune]", f"hydra.run.dir={run}"])],
                             capture_output=True, text=True, env=env, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
     return run

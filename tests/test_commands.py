@@ -1,5 +1,6 @@
 """generate, the config-to-maths path, EMA, the reranker, and the README / CI / wheel contracts."""
 
+import json
 import os
 import re
 import subprocess
@@ -172,12 +173,43 @@ def test_the_wheel_ships_the_configs_and_the_hydra_plugin(tmp_path):
     assert shown.returncode == 0 and "tiny_dit" in shown.stdout
 
 
-def test_the_embedded_default_collects_sim_demos_and_evaluates_in_the_sim(compose_config):
-    cfg = compose_config(tiny=False)
-    assert cfg.target == "all" and cfg.backbone.name == "tiny_dit" and list(cfg.stage) == ["pretrain", "finetune"]
-    assert cfg.data.generate.kind == "sim" and cfg.data.generate.task == "transfer_cube"
-    assert {s.generate.kind for s in cfg.data.mixture} == {"sim"}
-    assert cfg.callbacks.aloha_eval._target_ == "vidar.callbacks.AlohaEvalCallback"
+def test_the_embedded_default_is_the_recipe_at_30_minutes_and_runs_every_stage(compose_config, tmp_path, capsys):
+    from conftest import LATENT, TINY_DATA
+
+    from vidar.data.synthetic import ensure_synthetic_dataset
+
+    default = compose_config(tiny=False, default=True)  # `python -m vidar train`, no arguments
+    recipe = compose_config("experiment=cpu_policy", tiny=False)
+    assert default.target == "all" and default.idm_beside_video and list(default.stage) == ["finetune"]
+    assert default.data.generate.kind == "sim" and default.data.root == recipe.data.root  # the recipe reuses its demos
+    assert default.backbone.name == "latent_dit" and list(default.backbone.params.patch_size) == [2, 2, 2]
+    assert default.stage.finetune.max_minutes == 18 and default.stage.finetune.lr_decay == "cooldown"
+    assert default.idm.train.max_steps == 3500 and default.idm.train.codec_round_trip.probability == 0.5
+    closing = default.callbacks.aloha_eval
+    assert closing.episodes == 10 and closing.policy_factory.policy.candidates == 4
+    assert default.reranker.name == "consensus" and list(closing.skip_stages) == ["pretrain", "idm"]
+    assert compose_config(tiny=False).backbone.name == "tiny_dit"  # the base config, which TINY and these tests shrink
+
+    # the same composition at tiny size, two steps of each stage and a one-episode K = 4 closing evaluation
+    ensure_synthetic_dataset(tmp_path / "demos", episodes=3, num_steps=40)
+    tiny = [o for o in [*TINY_DATA, *LATENT] if not o.startswith(("data.mixture", "backbone=", "callbacks="))]
+    cfg = compose_config(*tiny, "backbone.autoencoder.max_steps=2", f"data.root={tmp_path / 'demos'}",
+                         "data.generate=null", "idm_beside_video=false",  # one thread per test worker (test_beside)
+                         "callbacks.aloha_eval.episodes=1", "callbacks.aloha_eval.max_steps=20",
+                         "callbacks.aloha_eval.camera_height=24", "callbacks.aloha_eval.camera_width=32",
+                         "callbacks.aloha_eval.policy_factory.policy.steps=1", tiny=False, default=True)
+    summary = train(cfg, tmp_path / "run")
+    assert summary["autoencoder"]["global_step"] == summary["idm"]["global_step"] == 2 and "progress" not in summary
+    assert [(s["name"], s["global_step"]) for s in summary["video"]] == [("finetune", 2)]
+    assert [(e["stage"], e["policy"]) for e in summary["evaluations"]] == [("finetune", "VidarPolicy")]
+    results = json.loads(next((tmp_path / "run/video/finetune/eval").glob("step_*/results.json")).read_text())
+    assert len(results["per_episode"][0]["policy"]["chunks"][0]["scores"]) == 4  # K = 4 ranked by consensus
+    assert "VidarPolicy on transfer_cube/clean: success rate" in capsys.readouterr().out
+    # target=idm on the default: the autoencoder its round trip reads is trained first, as target=all does
+    only_idm = train(compose_config(*tiny, "backbone.autoencoder.max_steps=2", f"data.root={tmp_path / 'demos'}",
+                                    "data.generate=null", "target=idm", "callbacks.aloha_eval=null", tiny=False,
+                                    default=True), tmp_path / "idm_run")
+    assert only_idm["autoencoder"]["global_step"] == only_idm["idm"]["global_step"] == 2 and "video" not in only_idm
 
 
 def test_an_empty_map_override_is_refused_and_null_turns_the_idm_eval_splits_off(run_cli, compose_config, tmp_path):

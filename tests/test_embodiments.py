@@ -269,12 +269,12 @@ def so101_run(so101, tmp_path_factory, cache_dir):
     import subprocess
     import sys
 
-    from conftest import TINY
+    from conftest import TINY, bare
 
     run = tmp_path_factory.mktemp("so101_run")
     env = {**os.environ, "VIDAR_CACHE": str(cache_dir), "HYDRA_FULL_ERROR": "0"}
-    result = subprocess.run([sys.executable, "-m", "vidar", "train", *TINY, f"data.root={so101}", "stage=[finetune]",
-                             f"hydra.run.dir={run}"], capture_output=True, text=True, env=env, timeout=300)
+    result = subprocess.run([sys.executable, "-m", "vidar", "train", *bare([*TINY, f"data.root={so101}", "stage=[finetune]",
+                             f"hydra.run.dir={run}"])], capture_output=True, text=True, env=env, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
     return run
 

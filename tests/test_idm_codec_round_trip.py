@@ -59,7 +59,7 @@ def test_the_round_trip_is_configured_or_refused_with_the_fix(tmp_path):
     assert CodecRoundTrip.from_config({"probability": 0.0, "latent_noise": 0.0, "weights": None}, tmp_path) is None
     with pytest.raises(ConfigError, match=r"unknown keys \['noise'\]"):
         CodecRoundTrip.from_config({"probability": 0.5, "noise": 0.1}, tmp_path)
-    with pytest.raises(ConfigError, match=r"autoencoder/weights.safetensors does not exist.*target=all backbone=latent_dit"):
+    with pytest.raises(ConfigError, match=r"autoencoder/weights.safetensors does not exist.*backbone=latent_dit and target=all or target=idm"):
         CodecRoundTrip.from_config({"probability": 0.5, "latent_noise": 0.0, "weights": None}, tmp_path)
     with pytest.raises(ConfigError, match=r"probability=1.5 must be in \(0, 1\]"):
         CodecRoundTrip(_codec(), 1.5)

@@ -221,9 +221,9 @@ def test_list_shows_every_builtin_and_its_state(run_cli):
 
 
 def cli_tiny(*extra: str) -> list[str]:
-    from conftest import TINY
+    from conftest import TINY, bare
 
-    return [*TINY, *extra]
+    return bare([*TINY, *extra])
 
 
 def test_two_value_multirun_produces_two_runs(run_cli, tmp_path):
@@ -415,10 +415,10 @@ def test_a_run_that_renders_without_a_working_gl_stops_before_any_stage_trains(t
     import subprocess
     import sys
 
-    from conftest import TINY
+    from conftest import TINY, bare
 
     env = {**os.environ, "MUJOCO_GL": "nonsense", "HYDRA_FULL_ERROR": "0"}
-    result = subprocess.run([sys.executable, "-m", "vidar", "train", *TINY, "callbacks=sim_eval",
+    result = subprocess.run([sys.executable, "-m", "vidar", "train", *bare([*TINY, "callbacks=sim_eval"]),
                              f"hydra.run.dir={tmp_path}"], capture_output=True, text=True, env=env, timeout=300)
     assert result.returncode == 2, result.stderr[-2000:]
     assert "renders in the MuJoCo simulator" in result.stderr and "MUJOCO_GL" in result.stderr

@@ -8,9 +8,9 @@ params:
   dim: 192
   depth: 4
   heads: 6
-  patch_size: [1, 2, 2]      # on 18x16 latents of 72x64 frames: 9x8 tokens a frame; [2, 2, 2] (two frames a token):
-                             # 0.52x the step time; in the minutes of 1,250 steps the decoded actions 19% closer, in those of
-                             # 3,000 steps K = 1 11/40 against 6/40 (docs/results/policy.md)
+  patch_size: [2, 2, 2]      # two frames a token, 9x8 tokens per pair on 18x16 latents of 72x64 frames: 0.52x the step time
+                             # of [1, 2, 2] (one frame a token); in the minutes of 1,250 steps the decoded actions 19% closer, in
+                             # those of 3,000 steps K = 1 11/40 against 6/40 (docs/results/policy.md); data.num_frames even
   text_dim: 64
   text_layers: 2
   concat_first_frame: true

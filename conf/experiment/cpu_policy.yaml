@@ -5,6 +5,7 @@
 # while the ResNet IDM (on real frames and their round trip through the autoencoder) trains beside them in a
 # second process; then the Vidar policy (K = 1, open loop) evaluated on 20 unseen seeds:
 #   python -m vidar train experiment=cpu_policy hydra.run.dir=RUN        # rerun the same line to resume
+# The embedded default (conf/experiment/quickstart.yaml, `python -m vidar train`) is this recipe at a fifth of its video minutes.
 # (98 min on 2 AMD EPYC cores, 1.55 GB, K = 1 51/80 on 80 seeds with the cool-down below, K = 4 `consensus` 33/40;
 # two runs at a constant rate: K = 1 30/80 and 46/80, K = 4 `consensus` 42/80 and 50/80; docs/results/policy.md.)
 # Test-time scaling on the same seeds, RERANKER = consensus (the best measured), progress (trained by the run), action,
@@ -20,9 +21,6 @@ defaults:
 target: all
 idm_beside_video: true     # the IDM in a second process beside the video stage: the 8,000 IDM steps below fit the 100 minutes
                            # (in order, with patches of one frame and 6,000 video steps: 106 min)
-backbone:
-  params:
-    patch_size: [2, 2, 2]  # two frames a token: 0.52x the step time of [1, 2, 2] (K = 1 11/40 against 6/40 in the same minutes)
 stage:
   finetune:
     max_steps: 30000       # a ceiling: the stage's minutes end it (16,883 steps on 2 AMD EPYC cores: 0.46 s a step beside the IDM, 0.27 alone)

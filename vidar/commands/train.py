@@ -19,7 +19,7 @@ from vidar.checkpoints import RUN_CONFIG, WEIGHTS
 from vidar.data.sources import target_embodiment
 from vidar.embodiment import EmbodimentSpec, is_simulator
 from vidar.errors import ConfigError
-from vidar.idm.codec_round_trip import require_codec
+from vidar.idm.codec_round_trip import enabled as codec_enabled, require_codec
 from vidar.runs import EMBODIMENT_RECORD
 from vidar.stages.autoencoder import train_autoencoder
 from vidar.stages.bc import train_bc
@@ -132,6 +132,13 @@ def beside_callbacks(beside: IDMBeside | None, run: TrainSettings) -> Callable[[
     return lambda stage: [beside.callback(wait_at_end=evaluation is not None and stage.name not in skipped)]
 
 
+def idm_needs_own_codec(checked: TrainSettings) -> bool:
+    """target=idm with the codec round trip on and no autoencoder file given: the run trains its own first (as
+    target=all does), so that `python -m vidar train target=idm` works on the embedded default."""
+    round_trip = checked.idm_train.codec_round_trip
+    return checked.target == "idm" and codec_enabled(round_trip) and not round_trip.get("weights")
+
+
 def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     """Train what `cfg.target` names, in `run_dir`; returns (and writes) a summary.
 
@@ -144,14 +151,13 @@ def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
     if checked.idm_beside_video:
         thread_split(torch.get_num_threads())  # a ConfigError with fewer than 2 threads to share
     if checked.target in ("idm", "all"):  # the IDM's codec round trip: this run's autoencoder, trained first, or a file
-        require_codec(checked.idm_train.codec_round_trip, run_dir,
-                      trained_first=checked.target == "all" and checked.autoencoder is not None)
+        require_codec(checked.idm_train.codec_round_trip, run_dir, trained_first=checked.autoencoder is not None)
         require_video_run(checked.idm_train.reimagined)  # its video run must exist now: it is not trained here
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     run_dir.mkdir(parents=True, exist_ok=True)
     spec = target_embodiment(cfg.data)  # collects the target's episodes first when they are missing
     for_embodiment(cfg, spec)
-    codec = checked.autoencoder if checked.target in ("video", "all") else None
+    codec = checked.autoencoder if checked.target in ("video", "all") or idm_needs_own_codec(checked) else None
     if codec is not None:  # a latent backbone's codec trained by this run: its file is the backbone's `pretrained`
         with open_dict(cfg):
             cfg.backbone.pretrained = str((run_dir / RUN_FOLDER / WEIGHTS).resolve())

@@ -164,6 +164,7 @@ def require_codec(config: Mapping[str, Any] | None, run_dir: Path, trained_first
     if not weights.is_file():
         raise ConfigError(
             f"idm.train.codec_round_trip needs a frame autoencoder, and {weights} does not exist: train the run with "
-            "target=all backbone=latent_dit (its autoencoder stage runs before the IDM), or set "
+            "backbone=latent_dit and target=all or target=idm (its autoencoder stage runs before the IDM), or set "
             "idm.train.codec_round_trip.weights to a run's autoencoder/weights.safetensors, or set "
-            "idm.train.codec_round_trip.probability=0")
+            "idm.train.codec_round_trip.probability=0 (the embedded default, conf/experiment/quickstart.yaml, turns it "
+            "on; '~experiment' starts from the base config without it)")
