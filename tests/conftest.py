@@ -103,12 +103,11 @@ def compose_config(cache_dir, monkeypatch):
 @pytest.fixture
 def run_cli(cache_dir):
     """Run `python -m vidar ...` in a subprocess; returns the CompletedProcess. `train` composes the base config
-    (`bare`) unless `default` or an experiment is given."""
+    (`bare`) unless an experiment is given."""
 
-    def run(*args: str, env: dict[str, str] | None = None, timeout: float = 300, default: bool = False,
-            **kwargs) -> subprocess.CompletedProcess:
+    def run(*args: str, env: dict[str, str] | None = None, timeout: float = 300, **kwargs) -> subprocess.CompletedProcess:
         full_env = {**os.environ, "VIDAR_CACHE": str(cache_dir), "HYDRA_FULL_ERROR": "0", **(env or {})}
-        if args and args[0] == "train" and not default:
+        if args and args[0] == "train":
             args = ("train", *bare(list(args[1:])))
         return subprocess.run([sys.executable, "-m", "vidar", *args], capture_output=True, text=True,
                               env=full_env, timeout=timeout, cwd=kwargs.get("cwd", ROOT))
