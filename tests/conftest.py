@@ -51,6 +51,13 @@ LATENT = ["backbone=latent_dit", "backbone.params.dim=64", "backbone.params.dept
           "backbone.autoencoder.width=8", "backbone.autoencoder.latent_channels=4", "backbone.autoencoder.batch_size=8"]
 
 
+
+def tiny_recipe(*dropped: str) -> list[str]:
+    """TINY_DATA and LATENT for an experiment that brings its own backbone and no pre-training mixture
+    (experiment=cpu_policy, the embedded default), less the overrides starting with `dropped`."""
+    return [o for o in [*TINY_DATA, *LATENT] if not o.startswith(("data.mixture", "backbone=", *dropped))]
+
+
 def bare(overrides: list[str]) -> list[str]:
     """`train` overrides on the base config: `~experiment` drops the embedded default's experiment
     (conf/experiment/quickstart.yaml, in conf/train.yaml's defaults), which TINY and most tests do not shrink and do

@@ -174,7 +174,7 @@ def test_the_wheel_ships_the_configs_and_the_hydra_plugin(tmp_path):
 
 
 def test_the_embedded_default_is_the_recipe_at_30_minutes_and_runs_every_stage(compose_config, tmp_path, capsys):
-    from conftest import LATENT, TINY_DATA
+    from conftest import tiny_recipe
 
     from vidar.data.synthetic import ensure_synthetic_dataset
 
@@ -192,7 +192,7 @@ def test_the_embedded_default_is_the_recipe_at_30_minutes_and_runs_every_stage(c
 
     # the same composition at tiny size, two steps of each stage and a one-episode K = 4 closing evaluation
     ensure_synthetic_dataset(tmp_path / "demos", episodes=3, num_steps=40)
-    tiny = [o for o in [*TINY_DATA, *LATENT] if not o.startswith(("data.mixture", "backbone=", "callbacks="))]
+    tiny = tiny_recipe("callbacks=")
     cfg = compose_config(*tiny, "backbone.autoencoder.max_steps=2", f"data.root={tmp_path / 'demos'}",
                          "data.generate=null", "idm_beside_video=false",  # one thread per test worker (test_beside)
                          "callbacks.aloha_eval.episodes=1", "callbacks.aloha_eval.max_steps=20",

@@ -252,11 +252,10 @@ def test_the_idm_trains_on_the_six_dim_robot_and_its_run_emits_six_dim_actions(c
 def test_the_embedded_default_trains_the_six_dim_robot_from_its_folder_alone(compose_config, tmp_path):
     # `python -m vidar train data.root=DIR` on the default's recipe (autoencoder, round-trip IDM, latent DiT), the
     # model sizes shrunk; episodes long enough for 8-frame clips at its 5 fps
-    from conftest import LATENT, TINY_DATA
+    from conftest import tiny_recipe
 
     root = F.write_v3(tmp_path / "so101", [60, 60, 60], SO101_CAMERAS, fps=30, robot=SO101)
-    tiny = [o for o in [*TINY_DATA, *LATENT]
-            if not o.startswith(("data=", "data.mixture", "data.generate", "backbone=", "callbacks="))]
+    tiny = tiny_recipe("data=", "data.generate", "callbacks=")
     cfg = compose_config(*tiny, "backbone.autoencoder.max_steps=2", f"data.root={root}", "idm_beside_video=false",
                          tiny=False, default=True)
     summary = train(cfg, tmp_path / "run")

@@ -126,10 +126,9 @@ def test_the_random_pick_is_seeded_and_uses_every_index():
 
 
 def test_the_cpu_policy_experiment_composes_and_runs_two_steps_of_every_stage(compose_config, tmp_path, capsys):
-    from conftest import LATENT, TINY_DATA, load_bench
+    from conftest import load_bench, tiny_recipe
 
-    # the experiment has no pre-training mixture and chooses latent_dit itself
-    tiny = [o for o in [*TINY_DATA, *LATENT] if not o.startswith(("data.mixture", "backbone="))]
+    tiny = tiny_recipe()  # the experiment has no pre-training mixture and chooses latent_dit itself
     tiny.append("idm_beside_video=false")  # one thread per test worker; tests/test_beside.py trains beside
     ensure_synthetic_dataset(tmp_path / "demos", episodes=3, num_steps=40)  # for the simulator's demonstrations
     with pytest.raises(ConfigError, match=r"data generate \(kind=synthetic\) has keys .* that its generator does not"):

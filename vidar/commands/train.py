@@ -19,7 +19,7 @@ from vidar.checkpoints import RUN_CONFIG, WEIGHTS
 from vidar.data.sources import target_embodiment
 from vidar.embodiment import EmbodimentSpec, is_simulator
 from vidar.errors import ConfigError
-from vidar.idm.codec_round_trip import enabled as codec_enabled, require_codec
+from vidar.idm.codec_round_trip import reads_run_codec, require_codec
 from vidar.runs import EMBODIMENT_RECORD
 from vidar.stages.autoencoder import train_autoencoder
 from vidar.stages.bc import train_bc
@@ -135,8 +135,7 @@ def beside_callbacks(beside: IDMBeside | None, run: TrainSettings) -> Callable[[
 def idm_needs_own_codec(checked: TrainSettings) -> bool:
     """target=idm with the codec round trip on and no autoencoder file given: the run trains its own first (as
     target=all does), so that `python -m vidar train target=idm` works on the embedded default."""
-    round_trip = checked.idm_train.codec_round_trip
-    return checked.target == "idm" and codec_enabled(round_trip) and not round_trip.get("weights")
+    return checked.target == "idm" and reads_run_codec(checked.idm_train.codec_round_trip)
 
 
 def train(cfg: DictConfig, run_dir: Path) -> dict[str, Any]:

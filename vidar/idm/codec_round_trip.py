@@ -149,6 +149,11 @@ def enabled(config: Mapping[str, Any] | None) -> bool:
     return bool(config) and float(config.get("probability") or 0) > 0
 
 
+def reads_run_codec(config: Mapping[str, Any] | None) -> bool:
+    """Whether the round trip is on and reads the run's own autoencoder (no `weights` file named)."""
+    return enabled(config) and not config.get("weights")
+
+
 def codec_weights(config: Mapping[str, Any], run_dir: Path) -> Path:
     """The autoencoder weights file the round trip reads: `weights`, else the run's own."""
     given = config.get("weights")
@@ -158,7 +163,7 @@ def codec_weights(config: Mapping[str, Any], run_dir: Path) -> Path:
 def require_codec(config: Mapping[str, Any] | None, run_dir: Path, trained_first: bool = False) -> None:
     """Raise ConfigError when the round trip is on but its autoencoder does not exist and will not be trained
     before the IDM (`trained_first`: this run's autoencoder stage runs first and writes the run's own)."""
-    if not enabled(config) or (trained_first and not config.get("weights")):
+    if not enabled(config) or (trained_first and reads_run_codec(config)):
         return
     weights = codec_weights(config, run_dir)
     if not weights.is_file():
